@@ -1,0 +1,1 @@
+"""GuideWalk-Kuavo drivers: robot description, wire codecs, hardware I/O behind small interfaces."""

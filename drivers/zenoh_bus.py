@@ -1,0 +1,108 @@
+"""Joint bus and IMU over zenoh: the runtime's link to the hardware emulator (or a zenoh robot bridge)."""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+import zenoh
+
+from drivers import wire
+from drivers.joint_bus import BusHealth, JointCommand, JointState
+from drivers.robot import NUM_JOINTS
+from drivers.zenoh_link import Keys, realtime_publisher
+
+
+class ZenohJointBus:
+    """Publishes JOINT_CMD, receives JOINT_STATE; ``send`` is one non-blocking put (~20 us)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, joint_indices: Sequence[int] = tuple(range(NUM_JOINTS))):
+        self.session = session
+        self.keys = keys
+        self.joint_indices = tuple(joint_indices)
+        self._mask = np.zeros(NUM_JOINTS, dtype=bool)
+        self._mask[list(self.joint_indices)] = True
+        self._decoder = wire.Decoder("joint states", wire.MsgType.JOINT_STATE)
+        self._seq = wire.Sequencer()
+        self._lock = threading.Lock()
+        self._latest: JointState | None = None
+        self.damping_reported = False
+        self.sent = 0
+        self.last_sent_seq = 0
+        self.applied_latency_ns: list[int] = []  # command stamp -> applied in the drives, same host clock
+        self._last_applied_seq = 0
+
+    def start(self) -> None:
+        self._pub = realtime_publisher(self.session, self.keys.joint_cmd)
+        self._sub = self.session.declare_subscriber(self.keys.joint_state, self._on_state)
+
+    def stop(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        out = self._decoder(sample.payload.to_bytes())
+        if out is None:
+            return
+        header, msg = out
+        st = JointState(msg.q, msg.qd, msg.tau, header.stamp_ns, time.monotonic_ns())
+        with self._lock:
+            self._latest = st
+            self.damping_reported = msg.damping
+            new_cmd = msg.applied_cmd_seq != self._last_applied_seq and msg.applied_at_ns > 0
+            if new_cmd and len(self.applied_latency_ns) < 100000:
+                self.applied_latency_ns.append(msg.applied_at_ns - msg.applied_cmd_stamp_ns)
+            self._last_applied_seq = msg.applied_cmd_seq
+
+    def send(self, cmd: JointCommand) -> None:
+        stamp = time.monotonic_ns()
+        c = cmd
+        q = np.where(self._mask, c.q, 0.0)
+        kp = np.where(self._mask, c.kp, 0.0)
+        kd = np.where(self._mask, c.kd, 0.0)
+        self.last_sent_seq = self._seq.next()
+        self._pub.put(wire.encode(wire.JointCmdMsg(q, np.where(self._mask, c.qd, 0.0), kp, kd,
+                                                   np.where(self._mask, c.tau_ff, 0.0)),
+                                  self.last_sent_seq, stamp))
+        self.sent += 1
+
+    def latest(self) -> JointState | None:
+        with self._lock:
+            return self._latest
+
+    def health(self) -> BusHealth:
+        with self._lock:
+            damping = self.damping_reported
+        rejected = sum(self._decoder.rejected.values())
+        counters = {"sent": self.sent, "received": self._decoder.accepted, "rejected": rejected}
+        if damping and self.sent:
+            return BusHealth(False, "drives report damping (command timeout)", counters)
+        return BusHealth(True, "", counters)
+
+
+class ZenohImu:
+    """Latest IMU sample from the IMU topic (gyro rad/s, specific force m/s², quat w,x,y,z)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.session, self.keys = session, keys
+        self._decoder = wire.Decoder("imu", wire.MsgType.IMU)
+        self._lock = threading.Lock()
+        self._latest: tuple[int, int, wire.ImuMsg] | None = None
+
+    def start(self) -> None:
+        self._sub = self.session.declare_subscriber(self.keys.imu, self._on_imu)
+
+    def stop(self) -> None:
+        self._sub.undeclare()
+
+    def _on_imu(self, sample: zenoh.Sample) -> None:
+        out = self._decoder(sample.payload.to_bytes())
+        if out is not None:
+            with self._lock:
+                self._latest = (out[0].stamp_ns, time.monotonic_ns(), out[1])
+
+    def latest(self) -> tuple[int, int, wire.ImuMsg] | None:
+        """(sensor stamp ns, received ns, message) or None before the first sample."""
+        with self._lock:
+            return self._latest

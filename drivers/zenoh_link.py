@@ -1,0 +1,112 @@
+"""Zenoh sessions and key expressions shared by the emulator, the runtime and teleop.
+
+Deterministic by construction: multicast scouting is always off and peers meet on explicit TCP
+endpoints. One process listens (the emulator, or the runtime for teleop), the others connect.
+Defaults are loopback (``tcp/127.0.0.1:PORT``); a robot config may name another interface.
+"""
+from __future__ import annotations
+
+import json
+import re
+import socket
+from dataclasses import dataclass
+
+import zenoh
+
+DEFAULT_SIM_PORT = 7450  # emulator's endpoint
+DEFAULT_TELEOP_PORT = 7451  # runtime's teleop endpoint
+_ENDPOINT = re.compile(r"^tcp/(?P<host>[0-9.]+|\[[0-9a-fA-F:]+\]|localhost):(?P<port>\d{1,5})$")
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (for tests and ad-hoc runs)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def validate_endpoint(endpoint: str) -> str:
+    m = _ENDPOINT.match(endpoint)
+    if not m or not (0 < int(m["port"]) < 65536):
+        raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7450")
+    return endpoint
+
+
+def make_config(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+    """A peer config with multicast scouting disabled and explicit endpoints only."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps([validate_endpoint(e) for e in (listen or [])]))
+    cfg.insert_json5("connect/endpoints", json.dumps([validate_endpoint(e) for e in (connect or [])]))
+    if connect:
+        # keep retrying a peer that is not up yet (the emulator may still be starting)
+        cfg.insert_json5("connect/timeout_ms", "-1")
+        cfg.insert_json5("connect/exit_on_failure", "false")
+    return cfg
+
+
+def open_session(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
+    return zenoh.open(make_config(listen, connect))
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under one namespace (one robot or one emulator instance)."""
+
+    prefix: str = "guidewalk"
+
+    @property
+    def joint_cmd(self) -> str:
+        return f"{self.prefix}/joint/cmd"
+
+    @property
+    def joint_state(self) -> str:
+        return f"{self.prefix}/joint/state"
+
+    @property
+    def imu(self) -> str:
+        return f"{self.prefix}/imu"
+
+    @property
+    def ground_truth(self) -> str:
+        return f"{self.prefix}/sim/ground_truth"
+
+    @property
+    def sim_control(self) -> str:
+        return f"{self.prefix}/sim/control"
+
+    @property
+    def depth(self) -> str:
+        return f"{self.prefix}/camera/depth"
+
+    @property
+    def teleop(self) -> str:
+        return f"{self.prefix}/teleop/request"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/status"
+
+
+def realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for control-path traffic: no batching, highest priority, drop rather than block."""
+    return session.declare_publisher(key, express=True, priority=zenoh.Priority.REAL_TIME,
+                                     congestion_control=zenoh.CongestionControl.DROP)
+
+
+def request(session: zenoh.Session, key: str, body: dict, timeout_s: float = 5.0) -> dict:
+    """One JSON request/reply over a zenoh queryable (emulator control, teleop); raises on no answer."""
+    from drivers import wire
+
+    data = wire.encode(wire.JsonMsg(wire.MsgType.CONTROL_REQ, body), 0)
+    for reply in session.get(key, payload=data, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        _, msg = wire.decode(reply.ok.payload.to_bytes(), wire.MsgType.CONTROL_REP)
+        return msg.body
+    raise TimeoutError(f"no reply on {key} within {timeout_s} s")

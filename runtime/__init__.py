@@ -1,0 +1,1 @@
+"""GuideWalk-Kuavo: runtime."""

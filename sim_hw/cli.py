@@ -1,0 +1,95 @@
+"""``guidewalk-sim-hw``: the MuJoCo hardware emulator of the Kuavo 4 Pro, headless by default."""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+
+from drivers.zenoh_link import DEFAULT_SIM_PORT, loopback_endpoint
+from sim_hw.emulator import EmulatorConfig, Faults, HardwareEmulator
+from sim_hw.scenes import SCENE_NAMES
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="guidewalk-sim-hw", description=__doc__)
+    p.add_argument("--scene", default="course", choices=SCENE_NAMES)
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--realtime", dest="clock", action="store_const", const="realtime", default="realtime",
+                       help="pace physics to the wall clock (default)")
+    clock.add_argument("--lockstep", dest="clock", action="store_const", const="lockstep",
+                       help="advance only on step requests (deterministic)")
+    p.add_argument("--speed", type=float, default=1.0, help="realtime pacing factor; 0 = as fast as possible")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latency-ms", type=float, default=0.0, help="command latency")
+    p.add_argument("--jitter-ms", type=float, default=0.0, help="uniform extra command latency")
+    p.add_argument("--sensor-latency-ms", type=float, default=0.0)
+    p.add_argument("--loss", type=float, default=0.0, help="command loss probability")
+    p.add_argument("--reorder", type=float, default=0.0, help="command reordering probability")
+    p.add_argument("--motor-timeout-ms", type=float, default=100.0)
+    p.add_argument("--harness", action="store_true", help="start hanging in a gantry spring until released")
+    p.add_argument("--endpoint", default=loopback_endpoint(DEFAULT_SIM_PORT), help="zenoh listen endpoint")
+    p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S wall seconds (0 = run until Ctrl-C)")
+    p.add_argument("--snapshot", metavar="PNG", help="render the scene with the robot at home to PNG and exit")
+    p.add_argument("--viewer", action="store_true", help="open the interactive MuJoCo viewer (needs a display)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    return p.parse_args(argv)
+
+
+def _status_line(emu: HardwareEmulator) -> str:
+    c = emu.stats.counters
+    return (f"\rsim {emu.sim.time:8.2f} s | rtf {emu.stats.rtf:5.2f} | cmd {c['cmd_applied']:7d} "
+            f"(lost {c['cmd_lost']}, bad {sum(emu._cmd_decoder.rejected.values())}) | "
+            f"{'DAMPING' if emu.sim.drives.damping else 'driven '} | overruns {c['overruns']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    faults = Faults(args.latency_ms, args.jitter_ms, args.sensor_latency_ms, args.loss, args.reorder)
+    cfg = EmulatorConfig(scene=args.scene, seed=args.seed, clock=args.clock, speed=args.speed,
+                         motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, endpoint=args.endpoint,
+                         prefix=args.prefix, faults=faults)
+    try:
+        cfg.validate()
+    except ValueError as e:
+        print(f"guidewalk-sim-hw: {e}", file=sys.stderr)
+        return 2
+    if args.snapshot:
+        from sim_hw.physics import EmulatedRobot
+        from sim_hw.render import snapshot
+        from sim_hw.scenes import build_scene
+
+        sim = EmulatedRobot(build_scene(args.scene, seed=args.seed))
+        print(snapshot(sim.model, sim.data, args.snapshot))
+        return 0
+    emu = HardwareEmulator(cfg)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    emu.start()
+    t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
+    viewer = None
+    if args.viewer:
+        import mujoco.viewer
+
+        viewer = mujoco.viewer.launch_passive(emu.sim.model, emu.sim.data)
+    try:
+        while not stop.is_set() and time.monotonic() < t_end:
+            if viewer is not None:
+                viewer.sync()
+            if not args.quiet:
+                print(_status_line(emu), end="", flush=True)
+            stop.wait(0.2 if viewer is None else 0.02)
+    finally:
+        if not args.quiet:
+            print()
+        emu.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
