@@ -319,6 +319,25 @@ class RobotDescription:
     def lidar_mount(self) -> SensorMount:
         return LIDAR_MOUNTS[self.lidar_mount_name]
 
+    @cached_property
+    def mirror_perm(self) -> np.ndarray:
+        """Index of each joint's mirror partner (left <-> right; head joints map to themselves)."""
+        names = list(self.joint_names)
+        swap = {"_l": "_r", "_r": "_l"}
+        out = []
+        for n in names:
+            for a, b in swap.items():
+                if n.startswith(("leg" + a, "zarm" + a)):
+                    n = n.replace(a, b, 1)
+                    break
+            out.append(names.index(n))
+        return np.array(out, dtype=np.int64)
+
+    @cached_property
+    def mirror_sign(self) -> np.ndarray:
+        """Sign of each joint angle under the sagittal mirror: roll (x) and yaw (z) joints flip."""
+        return np.array([-1.0 if j.axis in "xz" else 1.0 for j in self.joints])
+
     def joint(self, name: str) -> Joint:
         return self.joints[self.joint_names.index(name)]
 

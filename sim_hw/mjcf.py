@@ -107,6 +107,8 @@ def _body_extras(robot: RobotDescription, link: str, side: str) -> list[str]:
         for tag, x in (("toe", FOOT_TOE_X), ("heel", FOOT_HEEL_X)):
             out.append(f'<site name="{side}_foot_{tag}" pos="{_f(x, 0.0, FOOT_SOLE_Z)}"/>')
         out.append(f'<site name="{side}_foot" pos="{_f(cx, 0.0, FOOT_SOLE_Z)}"/>')
+        out.append(f'<site name="{side}_foot_touch" type="box" size="{_f(hx + 0.01, FOOT_HALF_WIDTH + 0.01, 0.02)}" '
+                   f'pos="{_f(cx, 0.0, FOOT_SOLE_Z)}"/>')
     if link == robot.depth_camera.link:
         out.append(_site("depth_camera", robot.depth_camera))
         from drivers.robot import DEPTH_HFOV_DEG, DEPTH_NATIVE_RESOLUTION
@@ -161,6 +163,12 @@ def _sensors() -> str:
     <accelerometer name="imu_acc" site="imu"/>
     <framequat name="imu_quat" objtype="site" objname="imu"/>
     <velocimeter name="imu_vel" site="imu"/>
+    <touch name="l_foot_force" site="l_foot_touch"/>
+    <touch name="r_foot_force" site="r_foot_touch"/>
+    <framepos name="l_foot_pos" objtype="site" objname="l_foot"/>
+    <framepos name="r_foot_pos" objtype="site" objname="r_foot"/>
+    <framelinvel name="l_foot_vel" objtype="site" objname="l_foot"/>
+    <framelinvel name="r_foot_vel" objtype="site" objname="r_foot"/>
   </sensor>"""
 
 
