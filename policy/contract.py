@@ -1,0 +1,171 @@
+"""The policy contract: what the student sees and what its actions mean, and the one ``assemble``.
+
+The student's observation (paper, appendix "Observation Terms for Student Policy") in three groups:
+- ``proprio`` (1-D): pose command (goal x, y in the base-yaw frame, heading error), base angular
+  velocity, projected gravity, joint positions relative to the default, joint velocities, last
+  action, time left — each with its scale and clip below;
+- ``height_scan`` (1, 17, 11): the shared sampler's encoding (``perception.height_scan``);
+- ``depth`` (1, 18, 32): the shared depth transform's output (``perception.depth``).
+Actions: 26 numbers in policy-joint order; joint target = default + action_scale * clip(action).
+
+``assemble`` is the only code that builds an observation from measurements: the runtime calls it
+every tick and the training environments call it on their batched state, so the two cannot drift.
+The contract serialises to JSON, which the exporter embeds in the TorchScript file and the loader
+checks against the robot description.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.robot import ROBOT, RobotDescription
+from perception.depth import DepthTransform
+from perception.height_scan import HeightScanGrid
+
+CONTRACT_VERSION = 1
+NUM_POLICY_JOINTS = 26
+
+
+@dataclass(frozen=True)
+class Term:
+    name: str
+    size: int
+    scale: float
+    clip: float
+
+
+PROPRIO_TERMS: tuple[Term, ...] = (
+    Term("pose_command", 3, 1.0, 10.0),  # goal dx, dy (m, base-yaw frame) and heading error (rad)
+    Term("base_ang_vel", 3, 0.25, 10.0),
+    Term("projected_gravity", 3, 1.0, 1.0),
+    Term("joint_pos", NUM_POLICY_JOINTS, 1.0, 10.0),  # relative to the default pose
+    Term("joint_vel", NUM_POLICY_JOINTS, 0.05, 10.0),
+    Term("last_action", NUM_POLICY_JOINTS, 1.0, 10.0),
+    Term("time_left", 1, 0.1, 10.0),  # seconds left for the current pose command
+)
+
+
+@dataclass(frozen=True)
+class PolicyContract:
+    version: int = CONTRACT_VERSION
+    robot: str = ROBOT.name
+    joint_names: tuple[str, ...] = ROBOT.policy_joint_names
+    default_q: tuple[float, ...] = tuple(float(x) for x in ROBOT.default_q[:NUM_POLICY_JOINTS])
+    kp: tuple[float, ...] = tuple(float(x) for x in ROBOT.kp[:NUM_POLICY_JOINTS])
+    kd: tuple[float, ...] = tuple(float(x) for x in ROBOT.kd[:NUM_POLICY_JOINTS])
+    action_scale: float = 0.25
+    action_clip: float = 10.0
+    dt: float = 0.02
+    proprio: tuple[Term, ...] = PROPRIO_TERMS
+    history: int = 1
+    height_scan: HeightScanGrid = field(default_factory=HeightScanGrid)
+    depth: DepthTransform = field(default_factory=DepthTransform)
+    goal_range_m: float = 20.0  # pose commands farther than this are rejected
+    time_budget_s: tuple[float, float] = (2.0, 60.0)
+    quaternion: str = "wxyz"  # MuJoCo convention, everywhere
+
+    @property
+    def proprio_size(self) -> int:
+        return sum(t.size for t in self.proprio) * self.history
+
+    @property
+    def depth_shape(self) -> tuple[int, int, int]:
+        return (1, self.depth.out_h, self.depth.out_w)
+
+    @property
+    def height_scan_shape(self) -> tuple[int, int, int]:
+        return (1, self.height_scan.nx, self.height_scan.ny)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["proprio"] = [asdict(t) for t in self.proprio]
+        d["height_scan"] = self.height_scan.to_dict()
+        d["depth"] = asdict(self.depth)
+        return json.dumps(d, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicyContract":
+        d = json.loads(text)
+        d["proprio"] = tuple(Term(**t) for t in d["proprio"])
+        d["height_scan"] = HeightScanGrid.from_dict(d["height_scan"])
+        d["depth"] = DepthTransform(**d["depth"])
+        for k in ("joint_names", "default_q", "kp", "kd", "time_budget_s"):
+            d[k] = tuple(d[k])
+        return cls(**d)
+
+    def differences(self, other: "PolicyContract") -> list[str]:
+        """Human-readable list of every field that differs (empty when equal)."""
+        a, b = json.loads(self.to_json()), json.loads(other.to_json())
+        return [f"{k}: expected {a.get(k)!r}, file has {b.get(k)!r}" for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k)]
+
+    def check_robot(self, robot: RobotDescription = ROBOT) -> list[str]:
+        """Mismatches between this contract and the robot description (joint order, count, defaults, gains)."""
+        problems = []
+        names = robot.policy_joint_names
+        if tuple(self.joint_names) != tuple(names):
+            if len(self.joint_names) != len(names):
+                problems.append(f"joint count: contract has {len(self.joint_names)}, robot has {len(names)}")
+            else:
+                bad = [f"{i}: {a} != {b}" for i, (a, b) in enumerate(zip(self.joint_names, names)) if a != b]
+                problems.append("joint order differs at " + ", ".join(bad[:5]))
+        for name, mine, theirs in (("default_q", self.default_q, robot.default_q[:NUM_POLICY_JOINTS]),
+                                   ("kp", self.kp, robot.kp[:NUM_POLICY_JOINTS]),
+                                   ("kd", self.kd, robot.kd[:NUM_POLICY_JOINTS])):
+            if len(mine) != len(theirs) or not np.allclose(mine, theirs, atol=1e-9):
+                problems.append(f"{name} differs from the robot description")
+        return problems
+
+    def targets(self, action: np.ndarray) -> np.ndarray:
+        """Joint targets (policy joints) for an action."""
+        return np.asarray(self.default_q) + self.action_scale * np.clip(action, -self.action_clip, self.action_clip)
+
+
+DEFAULT_CONTRACT = PolicyContract()
+
+
+def pose_command(base_xy: np.ndarray, base_yaw: np.ndarray, goal_xy: np.ndarray, goal_yaw: np.ndarray) -> np.ndarray:
+    """(B, 3): goal position in the base-yaw frame and the wrapped heading error, batched numpy."""
+    d = goal_xy - base_xy
+    c, s = np.cos(base_yaw), np.sin(base_yaw)
+    local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    heading = (goal_yaw - base_yaw + np.pi) % (2 * np.pi) - np.pi
+    return np.concatenate([local, heading[..., None]], -1)
+
+
+def assemble(contract: PolicyContract, *, pose_cmd: np.ndarray, base_ang_vel: np.ndarray, projected_gravity: np.ndarray,
+             joint_pos: np.ndarray, joint_vel: np.ndarray, last_action: np.ndarray, time_left: np.ndarray,
+             height_scan: np.ndarray, depth: np.ndarray, out: dict[str, np.ndarray] | None = None
+             ) -> dict[str, np.ndarray]:
+    """The student observation groups from batched measurements (B leading dimension everywhere).
+
+    ``joint_pos``/``joint_vel`` are the 26 policy joints (absolute angles; the default is removed here),
+    ``height_scan`` the encoded (B, 187) scan, ``depth`` the transformed (B, 18, 32) image.
+    ``out`` (preallocated float32 arrays) avoids allocation on the 50 Hz path.
+    """
+    values = {"pose_command": pose_cmd, "base_ang_vel": base_ang_vel, "projected_gravity": projected_gravity,
+              "joint_pos": joint_pos - np.asarray(contract.default_q), "joint_vel": joint_vel,
+              "last_action": last_action, "time_left": time_left.reshape(-1, 1)}
+    b = base_ang_vel.shape[0]
+    if out is None:
+        out = {"proprio": np.empty((b, contract.proprio_size), np.float32),
+               "height_scan": np.empty((b, *contract.height_scan_shape), np.float32),
+               "depth": np.empty((b, *contract.depth_shape), np.float32)}
+    i = 0
+    for t in contract.proprio:
+        v = values[t.name]
+        if v.shape[-1] != t.size:
+            raise ValueError(f"observation term {t.name} has size {v.shape[-1]}, the contract says {t.size}")
+        np.clip(v * t.scale, -t.clip, t.clip, out=out["proprio"][:, i:i + t.size], casting="unsafe")
+        i += t.size
+    hs = np.nan_to_num(height_scan, nan=0.0)  # unknown terrain reads as a flat floor at base level - offset
+    out["height_scan"][:] = hs.reshape(b, *contract.height_scan_shape)
+    out["depth"][:] = depth.reshape(b, *contract.depth_shape)
+    return out
+
+
+def contract_extra_files(contract: PolicyContract, golden: list[dict[str, Any]]) -> dict[str, str]:
+    return {"contract.json": contract.to_json(), "golden.json": json.dumps(golden)}

@@ -1,0 +1,80 @@
+"""Training terrain: a grid of scene tiles (types x difficulty levels) composed into one Scene.
+
+Tile (level l, type t) is the shared scene builder's scene for that type at difficulty l, moved to
+x = l * tile_length, y = t * tile_width. Robots spawn at a tile's start and walk +x, so walking
+off a tile leads into the next, harder level of the same type: a curriculum by geography, as in
+legged_gym. Level 0 of every type is nearly flat.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from sim_hw.scenes import Box, Cylinder, HeightGrid, Scene, build_scene
+
+TERRAIN_TYPES = ("flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam")
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    types: tuple[str, ...] = TERRAIN_TYPES
+    levels: int = 5
+    tile_length: float = 8.0
+    tile_width: float = 4.0
+    grid_resolution: float = 0.02  # height lookup grid for training (exact scene heights, sampled)
+
+    def validate(self) -> None:
+        unknown = set(self.types) - set(TERRAIN_TYPES)
+        if unknown:
+            raise ValueError(f"unknown terrain types {sorted(unknown)}; choose from {TERRAIN_TYPES}")
+        if not (1 <= self.levels <= 20) or self.tile_length < 6.0 or self.tile_width < 2.0:
+            raise ValueError("levels in [1, 20], tile_length >= 6 m, tile_width >= 2 m")
+
+
+def level_params(kind: str, level: int, levels: int, tile_width: float) -> dict:
+    """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest)."""
+    d = level / max(1, levels - 1)
+    width = tile_width - 0.4
+    if kind in ("stairs_up", "stairs_down"):
+        return dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
+    if kind in ("slope_up", "slope_down"):
+        return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
+    if kind == "beam":
+        return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
+    return {}
+
+
+def _moved(scene: Scene, dx: float, dy: float, prefix: str) -> tuple[list[Box], list[Cylinder]]:
+    boxes = [replace(b, name=prefix + b.name, center=(b.center[0] + dx, b.center[1] + dy, b.center[2]))
+             for b in scene.boxes]
+    cyls = [replace(c, name=prefix + c.name, center=(c.center[0] + dx, c.center[1] + dy)) for c in scene.cylinders]
+    return boxes, cyls
+
+
+@dataclass(frozen=True, eq=False)
+class TerrainGrid:
+    cfg: TerrainConfig
+    scene: Scene
+    origins: np.ndarray  # (levels, types, 2) spawn xy of each tile
+    heights: HeightGrid
+
+    @classmethod
+    def build(cls, cfg: TerrainConfig = TerrainConfig()) -> "TerrainGrid":
+        cfg.validate()
+        boxes: list[Box] = []
+        cyls: list[Cylinder] = []
+        origins = np.zeros((cfg.levels, len(cfg.types), 2))
+        for t, kind in enumerate(cfg.types):
+            for lvl in range(cfg.levels):
+                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width))
+                ox, oy = lvl * cfg.tile_length, t * cfg.tile_width
+                b, c = _moved(sc, ox, oy, f"L{lvl}T{t}_")
+                boxes += b
+                cyls += c
+                origins[lvl, t] = (ox + sc.start[0], oy + sc.start[1])
+        x_max = cfg.levels * cfg.tile_length + 2.0
+        y_max = len(cfg.types) * cfg.tile_width
+        scene = Scene("terrain_grid", tuple(boxes), tuple(cyls), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                      (-2.0, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__})
+        return cls(cfg, scene, origins, scene.height_grid(cfg.grid_resolution, margin=2.0))
