@@ -1,0 +1,372 @@
+"""Behaviour of the primitive-only scenes: exact heights, obstacle geometry, MJCF agreement with MuJoCo."""
+from __future__ import annotations
+
+import math
+import time
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sim_hw.scenes import SCENE_NAMES, Box, Cylinder, HeightGrid, Scene, build_scene, euler_to_quat, rotation_matrix
+
+TAN10 = math.tan(math.radians(10.0))
+_angle = st.floats(-math.pi, math.pi, allow_nan=False)
+_half = st.floats(0.05, 1.0, allow_nan=False)
+_angle_small = st.floats(-0.4, 0.4, allow_nan=False)
+
+
+def custom(boxes=(), cylinders=(), extent=(-3.0, 3.0, -3.0, 3.0)) -> Scene:
+    return Scene("custom", tuple(boxes), tuple(cylinders), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), extent, {})
+
+
+def compile_scene(scene: Scene, angle: str = "degree") -> tuple[mujoco.MjModel, mujoco.MjData]:
+    xml = (f'<mujoco><compiler angle="{angle}"/><default><default class="terrain"/><default class="obstacle"/>'
+           f'</default><worldbody><geom name="floor" type="plane" size="10 10 .1"/>{scene.mjcf_worldbody()}'
+           "</worldbody></mujoco>")
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def ray_heights(model, data, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    gid = np.zeros(1, np.int32)
+    down = np.array([0.0, 0.0, -1.0])
+    return np.array([5.0 - mujoco.mj_ray(model, data, np.array([a, b, 5.0]), down, None, 1, -1, gid)
+                     for a, b in zip(x, y)])
+
+
+def brute_box_top(box: Box, x: float, y: float) -> float:
+    """Independent check: intersect the vertical line with each of the 6 face planes, keep the hits that lie
+    on the face, take the highest (-inf if none)."""
+    r, c, h = rotation_matrix(box.euler), np.array(box.center), np.array(box.half_size)
+    best = -np.inf
+    for k in range(3):
+        n = r[:, k]
+        if abs(n[2]) < 1e-12:
+            continue
+        for sign in (-1.0, 1.0):
+            point_on_face = c + sign * h[k] * n
+            z = point_on_face[2] - (n[0] * (x - point_on_face[0]) + n[1] * (y - point_on_face[1])) / n[2]
+            q = r.T @ (np.array([x, y, z]) - c)
+            if np.all(np.abs(q) <= h + 1e-9):
+                best = max(best, z)
+    return best
+
+
+# ---- exact heights on known points --------------------------------------------------------------------
+
+def test_flat_is_ground_everywhere():
+    s = build_scene("flat")
+    assert s.goal[:2] == (5.0, 0.0) and s.boxes == () and s.cylinders == ()
+    np.testing.assert_array_equal(s.height_at(np.linspace(-9, 9, 7), 1.0), np.zeros(7))
+
+
+def test_stairs_up_treads_landing_and_ground():
+    s = build_scene("stairs_up")  # 0.10 x 0.30, 6 rises from x = 1.5
+    treads = 1.5 + (np.arange(5) + 0.5) * 0.3
+    np.testing.assert_allclose(s.height_at(treads, 0.3), 0.1 * np.arange(1, 6), atol=1e-12)
+    np.testing.assert_allclose(s.height_at([1.5 + 5 * 0.3 + 0.05, s.goal[0]], [0.0, s.goal[1]]), [0.6, 0.6], atol=1e-12)
+    assert s.height_at(1.49, 0.0) == 0.0 and s.height_at(1.51, 0.0) == pytest.approx(0.1)
+    assert s.height_at(treads[2], 1.01) == 0.0  # beside the 2 m wide flight
+    assert s.height_at(*s.start[:2]) == 0.0
+
+
+def test_stairs_down_starts_on_platform():
+    s = build_scene("stairs_down", step_height=0.12, n_steps=4)
+    assert s.height_at(*s.start[:2]) == pytest.approx(0.48)
+    treads = 1.5 + (np.arange(3) + 0.5) * 0.3
+    np.testing.assert_allclose(s.height_at(treads, -0.5), [0.36, 0.24, 0.12], atol=1e-12)
+    assert s.height_at(*s.goal[:2]) == 0.0 and s.goal[0] > 1.5 + 3 * 0.3
+
+
+def test_slope_up_exact_on_pitched_face():
+    s = build_scene("slope_up")  # 10 deg over 3 m from x = 1.5
+    for d in (0.01, 0.3, 1.5, 2.99):
+        assert s.height_at(1.5 + d, 0.7) == pytest.approx(d * TAN10, abs=1e-12)
+    assert s.height_at(1.5 - 1e-6, 0.0) == 0.0
+    assert s.height_at(*s.goal[:2]) == pytest.approx(3.0 * TAN10, abs=1e-12)
+    assert s.height_at(3.0, 1.01) == 0.0
+
+
+def test_slope_down_mirrors():
+    s = build_scene("slope_down", angle_deg=20.0, length=1.0)
+    rise = math.tan(math.radians(20.0))
+    assert s.height_at(*s.start[:2]) == pytest.approx(rise)
+    assert s.height_at(1.75, 0.0) == pytest.approx(0.75 * rise, abs=1e-12)
+    assert s.height_at(*s.goal[:2]) == 0.0
+
+
+def test_beam_top_versus_beside():
+    s = build_scene("beam")  # 0.25 wide, 4 m long, 0.15 high from x = 1.0
+    assert s.height_at(3.0, 0.0) == pytest.approx(0.15) and s.height_at(3.0, 0.124) == pytest.approx(0.15)
+    assert s.height_at(3.0, 0.126) == 0.0 and s.height_at(3.0, -0.3) == 0.0
+    assert s.height_at(*s.start[:2]) == 0.0 and s.height_at(*s.goal[:2]) == pytest.approx(0.15)
+
+
+@settings(max_examples=30, deadline=None)
+@given(e1=st.tuples(_angle_small, _angle_small, _angle), e2=st.tuples(_angle_small, _angle_small, _angle),
+       seed=st.integers(0, 2**31 - 1))
+def test_overlapping_boxes_take_the_highest_surface(e1, e2, seed):
+    rng = np.random.default_rng(seed)
+    boxes = [Box("low", (0.0, 0.0, 0.2), (1.0, 0.8, 0.2), e1),
+             Box("high", tuple(rng.uniform(-0.8, 0.8, 2)) + (0.3,), tuple(rng.uniform(0.05, 0.4, 3)), e2)]
+    s = custom(boxes, [Cylinder("pin", tuple(rng.uniform(-0.8, 0.8, 2)), 0.07, 0.3, base_z=0.3)])
+    xy = rng.uniform(-1.5, 1.5, size=(300, 2))
+    pin = s.cylinders[0]
+    expected = [max(0.0, *(brute_box_top(b, x, y) for b in boxes),
+                    pin.base_z + pin.height if math.hypot(x - pin.center[0], y - pin.center[1]) <= pin.radius else 0.0)
+                for x, y in xy]
+    np.testing.assert_allclose(s.height_at(xy[:, 0], xy[:, 1]), expected, atol=1e-9)
+
+
+def test_obstacles_count_in_height_and_broadcasting():
+    s = custom(cylinders=[Cylinder("post", (1.0, 0.0), 0.2, 0.8, base_z=0.1)])
+    assert s.height_at(1.0, 0.1) == pytest.approx(0.9) and s.height_at(1.0, 0.21) == 0.0
+    assert s.height_at(np.zeros((4, 1)), np.zeros((1, 5))).shape == (4, 5)
+    assert np.shape(s.height_at(0.0, 0.0)) == ()
+    assert np.isnan(s.height_at([np.nan, np.inf], [0.0, 0.0])).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(euler=st.tuples(_angle, _angle, _angle), half=st.tuples(_half, _half, _half),
+       seed=st.integers(0, 2**31 - 1))
+def test_rotated_box_matches_brute_force(euler, half, seed):
+    box = Box("b", (0.3, -0.2, 0.4), half, euler)
+    s = custom([box])
+    xy = np.random.default_rng(seed).uniform(-2.0, 2.0, size=(60, 2))
+    expected = [max(brute_box_top(box, x, y), 0.0) for x, y in xy]
+    np.testing.assert_allclose(s.height_at(xy[:, 0], xy[:, 1]), expected, atol=1e-9)
+
+
+# ---- obstacles ----------------------------------------------------------------------------------------
+
+def test_obstacle_layout_is_seeded_and_respects_gaps():
+    a, b = build_scene("obstacles", seed=3), build_scene("obstacles", seed=3)
+    assert a == b and a.mjcf_worldbody() == b.mjcf_worldbody()
+    assert build_scene("obstacles", seed=4).boxes != a.boxes
+    for seed in range(4):
+        s = build_scene("obstacles", seed=seed, min_gap=0.5)
+        obs = s.obstacles()
+        assert len(s.boxes) == 6 and len(s.cylinders) == 6 and len(obs) == 12 and s.goal[:2] == (8.0, 0.0)
+        for box in s.boxes:
+            assert all(0.1 <= h <= 0.3 for h in box.half_size[:2]) and 0.5 <= 2 * box.half_size[2] <= 1.2
+        for cyl in s.cylinders:
+            assert 0.1 <= cyl.radius <= 0.3 and 0.5 <= cyl.height <= 1.2
+        assert s.distance_to_obstacles(*s.start[:2]) >= 1.0 and s.distance_to_obstacles(*s.goal[:2]) >= 1.0
+    for seed in range(3):  # a region around start and goal: they are still kept 1 m clear
+        s = build_scene("obstacles", seed=seed, n_boxes=8, n_cylinders=8, region=(-2.0, 10.0, -2.0, 2.0), min_gap=0.3)
+        assert s.distance_to_obstacles(*s.start[:2]) >= 1.0 and s.distance_to_obstacles(*s.goal[:2]) >= 1.0
+        for o in obs:
+            pts = footprint_points(o)
+            assert (pts[:, 0] >= 1.0).all() and (pts[:, 0] <= 7.0).all()
+            assert (pts[:, 1] >= -2.5).all() and (pts[:, 1] <= 2.5).all()
+            others = custom([p for p in obs if p is not o and isinstance(p, Box)],
+                            [p for p in obs if p is not o and isinstance(p, Cylinder)])
+            assert others.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= 0.5 - 1e-9
+
+
+def footprint_points(o: Box | Cylinder, n: int = 25) -> np.ndarray:
+    """Points filling an obstacle footprint, boundary included."""
+    u, v = (g.ravel() for g in np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n)))
+    if isinstance(o, Cylinder):
+        keep = u**2 + v**2 <= 1.0
+        return np.stack([o.center[0] + o.radius * u[keep], o.center[1] + o.radius * v[keep]], 1)
+    lx, ly = u * o.half_size[0], v * o.half_size[1]
+    c, s = math.cos(o.euler[2]), math.sin(o.euler[2])
+    return np.stack([o.center[0] + c * lx - s * ly, o.center[1] + s * lx + c * ly], 1)
+
+
+@pytest.mark.parametrize("max_radius", [0.3, 0.12])
+def test_obstacle_circles_cover_every_footprint(max_radius):
+    wall = Box("wall", (2.0, 1.0, 0.5), (1.2, 0.05, 0.5), (0.0, 0.0, 0.4), "obstacle")
+    big = Box("big", (-1.0, -1.0, 0.5), (0.7, 0.45, 0.5), (0.0, 0.0, -1.1), "obstacle")
+    small = Box("small", (0.0, 2.0, 0.2), (0.1, 0.05, 0.2), kind="obstacle")
+    ramp = Box("ramp", (0.0, 0.0, 0.0), (1.0, 1.0, 0.1), (0.0, 0.2, 0.0))  # terrain: not an obstacle
+    scenes = [custom([wall, big, small, ramp], [Cylinder("c", (1.0, -2.0), 0.45, 1.0)]),
+              *(build_scene("obstacles", seed=k) for k in range(3)), build_scene("course")]
+    for s in scenes:
+        circles = s.obstacle_circles(max_radius)
+        for o in s.obstacles():
+            pts = footprint_points(o)
+            d = np.hypot(pts[:, None, 0] - circles[:, 0], pts[:, None, 1] - circles[:, 1]) - circles[:, 2]
+            assert (d.min(axis=1) <= 1e-12).all(), o.name
+    # Order: wall and big box (split), the small box (one circumcircle), the cylinder (kept whole).
+    circles = scenes[0].obstacle_circles(max_radius)
+    assert len(circles) > 4
+    assert (circles[:-1, 2] <= max_radius + 1e-12).all()
+    np.testing.assert_allclose(circles[-2], [0.0, 2.0, math.hypot(0.1, 0.05)])
+    assert circles[-1].tolist() == [1.0, -2.0, 0.45]
+    with pytest.raises(ValueError, match="max_radius"):
+        scenes[0].obstacle_circles(0.0)
+
+
+def test_distance_to_obstacles_known_values():
+    s = custom([Box("b", (2.0, 0.0, 0.5), (0.5, 0.25, 0.5), kind="obstacle"),
+                Box("r", (-2.0, 0.0, 0.5), (0.5, 0.25, 0.5), (0.0, 0.0, math.pi / 2), "obstacle"),
+                Box("terrain", (0.0, 0.0, 0.1), (0.2, 0.2, 0.1))],
+               [Cylinder("c", (0.0, 3.0), 0.5, 1.0)])
+    x = np.array([3.5, 2.0, 3.5, 2.1, -2.0, -2.0, 0.0, 0.0, 0.0])
+    y = np.array([0.0, 1.25, 1.25, 0.1, 1.5, -0.75, 4.0, 3.1, 0.0])
+    expected = [1.0, 1.0, math.sqrt(2.0), 0.0, 1.0, 0.25, 0.5, 0.0, 1.5]  # the terrain box is no obstacle
+    np.testing.assert_allclose(s.distance_to_obstacles(x, y), expected, atol=1e-12)
+    assert s.distance_to_obstacles(np.zeros((3, 1)), np.zeros((1, 2))).shape == (3, 2)
+    assert np.isinf(custom().distance_to_obstacles(0.0, 0.0))
+    assert custom().obstacle_circles().shape == (0, 3)
+
+
+def test_course_blocks_straight_line():
+    s = build_scene("course")
+    assert s == build_scene("course")
+    (sx, sy, _), (gx, gy, _) = s.start, s.goal
+    assert 5.0 <= math.hypot(gx - sx, gy - sy) <= 6.0
+    line = np.linspace(0.0, 1.0, 501)
+    assert s.distance_to_obstacles(sx + line * (gx - sx), sy + line * (gy - sy)).min() == 0.0
+    assert s.distance_to_obstacles(sx, sy) > 0.5 and s.distance_to_obstacles(gx, gy) > 0.5
+    assert s.height_at(sx, sy) == 0.0 and s.height_at(gx, gy) == 0.0
+    assert any(b.kind == "terrain" and b.euler[1] != 0.0 for b in s.boxes)  # a ramp
+    steps = sorted({round(2 * b.half_size[2], 6) for b in s.boxes if b.kind == "terrain" and not any(b.euler)})
+    assert steps[:2] == [0.08, 0.16]
+
+
+# ---- MuJoCo agreement ---------------------------------------------------------------------------------
+
+def tilted_scene() -> Scene:
+    return custom([Box("ridge", (0.0, 0.0, 0.3), (0.6, 0.4, 0.3), (0.7, 0.5, 0.3)),
+                   Box("wedge", (1.2, -1.0, 0.0), (0.5, 0.5, 0.5), (0.0, math.pi / 4, 0.2)),
+                   Box("crate", (-1.2, 1.0, 0.25), (0.3, 0.2, 0.25), (0.0, 0.0, 0.9), "obstacle"),
+                   Box("platform", (-1.2, -1.2, 0.1), (0.6, 0.6, 0.1))],
+                  [Cylinder("stone", (1.5, 1.5), 0.4, 0.2, kind="terrain"),
+                   Cylinder("post", (-1.3, -1.1), 0.1, 1.0, base_z=0.2)])  # stands on the platform
+
+
+@pytest.mark.parametrize("name", [*SCENE_NAMES, "obstacles_seed7", "tilted"])
+def test_mjcf_compiles_and_rays_agree_with_height_at(name):
+    s = tilted_scene() if name == "tilted" else build_scene("obstacles", seed=7) if name == "obstacles_seed7" \
+        else build_scene(name)
+    model, data = compile_scene(s)
+    prims = (*s.boxes, *s.cylinders)
+    assert model.ngeom == 1 + len(prims) and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor") == 0
+    xml = s.mjcf_worldbody()
+    for p in prims:
+        assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, p.name) > 0
+        assert f'name="{p.name}" class="{p.kind}"' in xml
+    assert "plane" not in xml
+    xmin, xmax, ymin, ymax = s.extent
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(xmin - 0.5, xmax + 0.5, 400), rng.uniform(ymin - 0.5, ymax + 0.5, 400)
+    if prims:  # also aim at every primitive, so small ones are hit for sure
+        x = np.concatenate([x, [p.center[0] for p in prims]])
+        y = np.concatenate([y, [p.center[1] for p in prims]])
+    np.testing.assert_allclose(ray_heights(model, data, x, y), s.height_at(x, y), atol=1e-6, rtol=0)
+
+
+def test_mjcf_rotation_convention_independent_of_compiler_angle():
+    s = tilted_scene()
+    for angle in ("degree", "radian"):
+        model, _ = compile_scene(s, angle)
+        for b in s.boxes:
+            gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, b.name)
+            mat = np.zeros(9)
+            mujoco.mju_quat2Mat(mat, model.geom_quat[gid])
+            np.testing.assert_allclose(mat.reshape(3, 3), rotation_matrix(b.euler), atol=1e-12)
+    # Box.euler means what MuJoCo's own euler attribute means (intrinsic 'xyz', radians).
+    euler = (0.7, -0.5, 1.9)
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><compiler angle="radian"/><worldbody>'
+        f'<geom type="box" size="1 1 1" euler="{" ".join(map(str, euler))}"/></worldbody></mujoco>')
+    np.testing.assert_allclose(model.geom_quat[0], euler_to_quat(euler), atol=1e-12)
+
+
+# ---- height grid --------------------------------------------------------------------------------------
+
+def test_height_grid_lookup():
+    s = build_scene("slope_up")
+    g = s.height_grid(resolution=0.02, margin=0.5)
+    nx, ny = g.heights.shape
+    gx = g.origin[0] + np.arange(nx) * g.resolution
+    gy = g.origin[1] + np.arange(ny) * g.resolution
+    assert gx[0] <= s.extent[0] - 0.5 and gx[-1] >= s.extent[1] + 0.5 - 1e-9 and gy[-1] >= s.extent[3] + 0.5 - 1e-9
+    np.testing.assert_allclose(g.lookup(gx[:, None], gy[None, :]), g.heights, atol=1e-12)
+    # Where the terrain is one plane over a cell's neighbourhood (away from edges and kinks), the bilinear
+    # lookup is exact: flat parts and the ramp alike. Planarity is judged on a 7x7 stencil over +-1.5 cells.
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(s.extent[0], s.extent[1], 4000), rng.uniform(s.extent[2], s.extent[3], 4000)
+    dx, dy = (o.ravel() for o in np.meshgrid(*2 * [np.linspace(-1.5, 1.5, 7) * g.resolution], indexing="ij"))
+    around = s.height_at(x[:, None] + dx, y[:, None] + dy)
+    a = np.stack([dx, dy, np.ones_like(dx)], 1)
+    residual = np.abs(around - (around @ np.linalg.pinv(a).T) @ a.T).max(axis=1)
+    planar = residual < 1e-9
+    assert planar.mean() > 0.8 and (np.abs(s.height_at(x[planar], y[planar]) - 0.0) > 0.01).sum() > 100
+    np.testing.assert_allclose(g.lookup(x[planar], y[planar]), s.height_at(x[planar], y[planar]), atol=1e-9)
+    assert g.lookup(np.zeros((2, 1)), np.zeros(3)).shape == (2, 3)
+
+
+def test_height_grid_bilinear_and_clamped():
+    g = HeightGrid((0.0, 0.0), 1.0, np.array([[0.0, 1.0], [2.0, 3.0]]))
+    np.testing.assert_allclose(g.lookup([0.5, 0.25, -5.0, 5.0, 5.0, 0.5], [0.5, 0.0, -5.0, 5.0, 0.5, -9.0]),
+                               [1.5, 0.5, 0.0, 3.0, 2.5, 1.0])
+    with pytest.raises(ValueError):
+        HeightGrid((0.0, 0.0), 0.1, np.zeros((1, 5)))
+    with pytest.raises(ValueError):
+        HeightGrid((0.0, 0.0), 0.0, np.zeros((3, 5)))
+
+
+# ---- validation ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, params, match", [
+    ("stairs", {}, "valid names: flat, stairs_up"),
+    ("flat", {"length": 3.0}, "valid parameters: none"),
+    ("stairs_up", {"step_hieght": 0.1}, "step_height"),
+    ("stairs_up", {"step_height": -0.1}, "step_height"),
+    ("stairs_up", {"n_steps": 0}, "n_steps"),
+    ("stairs_down", {"n_steps": 2.5}, "n_steps"),
+    ("stairs_down", {"width": float("nan")}, "width"),
+    ("slope_up", {"angle_deg": 45.0}, "angle_deg"),
+    ("slope_down", {"length": float("inf")}, "length"),
+    ("beam", {"start_x": 0.0}, "start_x"),
+    ("beam", {"height": "tall"}, "height"),
+    ("obstacles", {"region": (1.0, 1.2, -2.0, 2.0)}, "region"),
+    ("obstacles", {"min_gap": -0.1}, "min_gap"),
+    ("obstacles", {"n_boxes": 40, "n_cylinders": 40}, "could not place"),
+    ("course", {"seed_": 1}, "valid parameters: none"),
+])
+def test_bad_names_and_params_raise(name, params, match):
+    with pytest.raises(ValueError, match=match):
+        build_scene(name, **params)
+
+
+def test_bad_primitives_and_scenes_raise():
+    with pytest.raises(ValueError, match="half_size"):
+        Box("b", (0, 0, 0), (0.1, -0.1, 0.1))
+    with pytest.raises(ValueError, match="finite"):
+        Box("b", (0, float("nan"), 0), (0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match="radius"):
+        Cylinder("c", (0, 0), 0.0, 1.0)
+    with pytest.raises(ValueError, match="name"):
+        Cylinder('bad"name', (0, 0), 0.1, 1.0)
+    with pytest.raises(ValueError, match="unique"):
+        custom([Box("b", (0, 0, 0), (1, 1, 1))], [Cylinder("b", (0, 0), 0.1, 1.0)])
+    with pytest.raises(ValueError, match="upright"):
+        custom([Box("b", (0, 0, 0), (1, 1, 1), (0.1, 0.0, 0.0), "obstacle")])
+
+
+def test_params_recorded_and_height_fast():
+    s = build_scene("stairs_up", n_steps=3)
+    assert s.params == {"step_height": 0.1, "step_depth": 0.3, "n_steps": 3, "width": 2.0, "start_x": 1.5}
+    assert build_scene("obstacles", seed=5).params["seed"] == 5
+    s = build_scene("obstacles", n_boxes=15, n_cylinders=15, region=(1.0, 12.0, -4.0, 4.0), min_gap=0.3)
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-1.0, 13.0, (256, 187)), rng.uniform(-5.0, 5.0, (256, 187))
+    s.height_at(x, y)
+    best = min(_timed(s.height_at, x, y) for _ in range(5))
+    assert best < 0.05  # typically ~1-2 ms; the bound only catches an accidental O(points x primitives) path
+
+
+def _timed(f, *args) -> float:
+    t0 = time.perf_counter()
+    f(*args)
+    return time.perf_counter() - t0
