@@ -1,0 +1,243 @@
+"""Flight recorder: every control tick to an MCAP file, plus an in-memory ring dumped on faults.
+
+Encoding: JSON messages (``message_encoding="json"``) with a JSON schema, channels ``tick`` and
+``event``; ``log_time`` is wall-clock ns. JSON is ample at 50 Hz and readable by any MCAP tool.
+
+The control loop pays only for a snapshot of its fields (numpy arrays -> lists, non-finite floats ->
+null, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
+``max_array_len`` items -> a size stub; each counted). JSON encoding, compression and disk I/O run on
+a background writer thread fed by a bounded queue: when it is full the tick is dropped and counted,
+so a slow disk never blocks the loop. Chunks are small (64 KiB) and the file is flushed every
+second, so a watchdog SIGABRT loses only the open chunk plus about a second of the main file.
+"""
+from __future__ import annotations
+
+import collections
+import datetime
+import json
+import math
+import queue
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import Writer
+
+TICK_SCHEMA = {
+    "title": "guidewalk.Tick",
+    "type": "object",
+    "description": "One control tick. Fields are free-form; these are the ones the runtime writes.",
+    "properties": {
+        "t": {"type": "number", "description": "runtime clock, s"},
+        "state": {"type": "string"},
+        "obs": {"description": "observation summary or full proprio vector"},
+        "action": {"type": "array", "items": {"type": ["number", "null"]}},
+        "targets": {"type": "array", "items": {"type": ["number", "null"]}},
+        "timings": {"type": "object", "description": "wake, observe, infer, send lateness, s",
+                    "properties": {k: {"type": ["number", "null"]}
+                                   for k in ("wake", "observe", "infer", "send")}},
+        "faults": {"type": "array"},
+    },
+    "additionalProperties": True,
+}
+EVENT_SCHEMA = {
+    "title": "guidewalk.Event",
+    "type": "object",
+    "description": "State change, fault, teleop request or recorder note.",
+    "properties": {"t": {"type": "number"}, "kind": {"type": "string"}},
+    "required": ["kind"],
+    "additionalProperties": True,
+}
+_MAX_DEPTH = 8
+_CHUNK_BYTES = 64 * 1024
+_FLUSH_S = 1.0
+_STOP = object()
+
+
+class FlightRecorder:
+    """Records ticks/events to ``path`` (None: ring only) and dumps the last ``ring_seconds`` on demand.
+
+    ``record_tick``/``record_event`` never raise; problems show up in :attr:`stats`.
+    """
+
+    def __init__(self, path: str | Path | None, ring_seconds: float = 10.0, rate_hz: float = 50.0,
+                 dump_dir: str | Path | None = None, queue_size: int = 512,
+                 max_array_len: int = 4096) -> None:
+        self.path = None if path is None else Path(path)
+        self.ring_seconds = float(ring_seconds)
+        self.max_array_len = max_array_len
+        base = self.path.parent if self.path is not None else Path(tempfile.gettempdir())
+        self.dump_dir = Path(dump_dir) if dump_dir is not None else base
+        cap = max(1, math.ceil(ring_seconds * rate_hz)) + 1  # bounds memory if ticks come too fast
+        self._ring: collections.deque = collections.deque(maxlen=cap)
+        self._events: collections.deque = collections.deque(maxlen=256)
+        self._lock = threading.Lock()
+        self._stats = dict(ticks=0, events=0, written=0, dropped=0, errors=0, write_errors=0,
+                           unserialisable=0, truncated=0, dumps=0, dump_errors=0)
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")
+            self._writer, self._channels = _open_mcap(self._file)
+            self._thread = threading.Thread(target=self._write_loop, name="flight-recorder", daemon=True)
+            self._thread.start()
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return dict(self._stats)
+
+    def record_tick(self, **fields: Any) -> None:
+        """Snapshot one tick (``t`` defaults to monotonic seconds); cheap, never raises."""
+        self._record("tick", fields)
+
+    def record_event(self, kind: str, **fields: Any) -> None:
+        """A state change, fault, teleop request...; kept in the ring too; never raises."""
+        self._record("event", {"kind": kind, **fields})
+
+    def _record(self, channel: str, fields: dict) -> None:
+        try:
+            mono = time.monotonic()
+            fields.setdefault("t", mono)
+            snap = self._snapshot(fields, 0)
+            item = (channel, time.time_ns(), snap)
+            with self._lock:
+                self._stats["ticks" if channel == "tick" else "events"] += 1
+                if channel == "tick":
+                    ring = self._ring
+                    ring.append((mono, item))
+                    while ring[0][0] < mono - self.ring_seconds:
+                        ring.popleft()
+                else:
+                    self._events.append((mono, item))
+            if self._thread is not None and not self._closed:
+                try:
+                    self._queue.put_nowait(item)
+                except queue.Full:
+                    self._stats["dropped"] += 1
+        except Exception:  # noqa: BLE001 - the control loop must never see recorder trouble
+            self._stats["errors"] += 1
+
+    def _snapshot(self, value: Any, depth: int) -> Any:
+        """A JSON-ready deep copy: the caller may mutate its arrays/dicts right after the call."""
+        if value is None or isinstance(value, (bool, int, str)):
+            return value
+        if isinstance(value, float):
+            return value if math.isfinite(value) else None
+        if isinstance(value, np.ndarray):
+            return self._array(value)
+        if isinstance(value, np.generic):
+            return self._snapshot(value.item(), depth)
+        if depth < _MAX_DEPTH:
+            if isinstance(value, dict):
+                return {str(k): self._snapshot(v, depth + 1) for k, v in value.items()}
+            if isinstance(value, (list, tuple)):
+                if len(value) > self.max_array_len:
+                    self._stats["truncated"] += 1
+                    return {"truncated": True, "len": len(value)}
+                return [self._snapshot(v, depth + 1) for v in value]
+        self._stats["unserialisable"] += 1
+        return f"<unserialisable {type(value).__name__}>"
+
+    def _array(self, a: np.ndarray) -> Any:
+        if a.size > self.max_array_len:
+            self._stats["truncated"] += 1
+            return {"truncated": True, "shape": list(a.shape), "dtype": str(a.dtype)}
+        if a.dtype.kind in "biu":
+            return a.tolist()
+        if a.dtype.kind == "f":
+            finite = np.isfinite(a)
+            if finite.all():
+                return a.tolist()
+            out = a.astype(object)
+            out[~finite] = None
+            return out.tolist()
+        return self._snapshot(a.tolist(), 1)
+
+    def _write_loop(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=_FLUSH_S)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                return
+            try:
+                if item is not None:
+                    _add(self._writer, self._channels, item)
+                    self._stats["written"] += 1
+                if time.monotonic() - last_flush >= _FLUSH_S:
+                    self._file.flush()
+                    last_flush = time.monotonic()
+            except Exception:  # noqa: BLE001 - keep recording the next ticks
+                self._stats["write_errors"] += 1
+
+    def dump(self, reason: str) -> Path | None:
+        """Write the ring (last ``ring_seconds`` of ticks, recent events) to a new MCAP; None on failure.
+
+        Synchronous (a few ms per second of ring at 50 Hz): call it from the fault handler or slow loop.
+        """
+        self.record_event("dump", reason=reason)
+        with self._lock:
+            ticks = list(self._ring)
+            events = list(self._events)
+        if ticks:
+            events = [e for e in events if e[0] >= ticks[0][0]]
+        items = [it for _, it in sorted(ticks + events, key=lambda e: e[0])]
+        stem = self.path.stem if self.path is not None else "flight"
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = self.dump_dir / f"{stem}-fault-{stamp}-{self._stats['dumps']:03d}.mcap"
+        try:
+            self.dump_dir.mkdir(parents=True, exist_ok=True)
+            with open(out, "wb") as f:
+                writer, channels = _open_mcap(f)
+                writer.add_metadata("dump", {"reason": str(reason), "ring_seconds": str(self.ring_seconds)})
+                for item in items:
+                    _add(writer, channels, item)
+                writer.finish()
+        except Exception:  # noqa: BLE001 - a failed dump must not break fault handling
+            self._stats["dump_errors"] += 1
+            return None
+        self._stats["dumps"] += 1
+        return out
+
+    def close(self) -> None:
+        """Drain the queue and finish the MCAP (summary + footer); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is None:
+            return
+        self._queue.put(_STOP)
+        self._thread.join()
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> FlightRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _open_mcap(stream: Any) -> tuple[Writer, dict[str, int]]:
+    writer = Writer(stream, chunk_size=_CHUNK_BYTES)
+    writer.start(profile="", library="guidewalk-kuavo")
+    channels = {}
+    for topic, schema in (("tick", TICK_SCHEMA), ("event", EVENT_SCHEMA)):
+        sid = writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+        channels[topic] = writer.register_channel(topic, "json", sid)
+    return writer, channels
+
+
+def _add(writer: Writer, channels: dict[str, int], item: tuple) -> None:
+    channel, log_ns, snap = item
+    data = json.dumps(snap, separators=(",", ":"), allow_nan=False).encode()
+    writer.add_message(channels[channel], log_time=log_ns, data=data, publish_time=log_ns)

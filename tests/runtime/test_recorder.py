@@ -1,0 +1,161 @@
+"""Flight recorder: MCAP written and read back with the mcap reader, fault ring, hostile input, cost."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from runtime.recorder import FlightRecorder
+
+NJ = 29
+
+
+def _read(path: Path) -> dict[str, list[dict]]:
+    """Decoded messages per topic; also checks schema/encoding and the summary written by close()."""
+    out: dict[str, list[dict]] = {"tick": [], "event": []}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            json.loads(schema.data)
+            out[channel.topic].append(json.loads(message.data))
+        summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == sum(map(len, out.values()))
+    return out
+
+
+def _tick(rec: FlightRecorder, i: int, rng: np.random.Generator) -> None:
+    rec.record_tick(t=i * 0.02, state="WALK", obs=rng.normal(size=96), action=rng.normal(size=NJ),
+                    targets=rng.normal(size=NJ), timings={"wake": 1e-4, "observe": 3e-4, "infer": 2e-3,
+                                                          "send": 5e-5}, faults=[])
+
+
+def test_ticks_and_events_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "run" / "flight.mcap"
+    rng = np.random.default_rng(0)
+    with FlightRecorder(path) as rec:
+        rec.record_event("state", old="IDLE", new="WALK")
+        for i in range(300):
+            _tick(rec, i, rng)
+        rec.record_event("teleop", request="stop")
+    msgs = _read(path)
+    assert len(msgs["tick"]) == 300 and [m["kind"] for m in msgs["event"]] == ["state", "teleop"]
+    first = msgs["tick"][0]
+    assert set(first) == {"t", "state", "obs", "action", "targets", "timings", "faults"}
+    assert [m["t"] for m in msgs["tick"]] == [i * 0.02 for i in range(300)]
+    assert len(first["obs"]) == 96 and len(first["action"]) == NJ and first["timings"]["infer"] == 2e-3
+    assert rec.stats["written"] == 302 and rec.stats["dropped"] == rec.stats["errors"] == 0
+
+
+def test_nan_becomes_null_and_numpy_scalars_convert(tmp_path: Path) -> None:
+    path = tmp_path / "f.mcap"
+    with FlightRecorder(path) as rec:
+        rec.record_tick(action=np.array([1.0, np.nan, np.inf]), q=np.float32(0.5), n=np.int64(3),
+                        x=float("nan"), m=np.array([[1, 2], [3, 4]], dtype=np.int16), z=np.array(np.nan),
+                        b=np.array([True, False]))
+    (m,) = _read(path)["tick"]
+    assert m["action"] == [1.0, None, None] and m["q"] == 0.5 and m["n"] == 3 and m["x"] is None
+    assert m["m"] == [[1, 2], [3, 4]] and m["z"] is None and m["b"] == [True, False]
+    assert isinstance(m["t"], float)  # defaulted to the monotonic clock
+
+
+def test_snapshot_is_a_copy(tmp_path: Path) -> None:
+    path = tmp_path / "f.mcap"
+    a, timings = np.zeros(3), {"wake": 0.0}
+    with FlightRecorder(path) as rec:
+        rec.record_tick(action=a, timings=timings)
+        a[:] = 7.0
+        timings["wake"] = 9.0
+    (m,) = _read(path)["tick"]
+    assert m["action"] == [0.0, 0.0, 0.0] and m["timings"] == {"wake": 0.0}
+
+
+def test_ring_keeps_last_ticks_and_dumps_on_fault(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    with FlightRecorder(tmp_path / "flight.mcap", ring_seconds=1.0, rate_hz=50.0) as rec:
+        for i in range(200):
+            _tick(rec, i, rng)
+        rec.record_event("fault", code="joint_over_temp", joint=7)
+        out = rec.dump("joint_over_temp")
+    assert out is not None and out.exists() and out.parent == tmp_path and out != tmp_path / "flight.mcap"
+    msgs = _read(out)
+    ts = [m["t"] for m in msgs["tick"]]
+    assert ts == [i * 0.02 for i in range(200 - 51, 200)]  # 1 s at 50 Hz (+1 tick), newest last
+    assert [m["kind"] for m in msgs["event"]] == ["fault", "dump"]
+    assert msgs["event"][1]["reason"] == "joint_over_temp"
+    with open(out, "rb") as f:
+        (meta,) = list(make_reader(f).iter_metadata())
+    assert meta.name == "dump" and meta.metadata["reason"] == "joint_over_temp"
+    assert rec.stats["dumps"] == 1
+    assert len(_read(tmp_path / "flight.mcap")["tick"]) == 200
+
+
+def test_ring_drops_ticks_older_than_ring_seconds(tmp_path: Path) -> None:
+    rec = FlightRecorder(None, ring_seconds=0.2, rate_hz=1000.0, dump_dir=tmp_path)
+    for i in range(10):
+        rec.record_tick(i=i)
+    time.sleep(0.3)
+    for i in range(10, 15):
+        rec.record_tick(i=i)
+    out = rec.dump("test")
+    rec.close()
+    assert out is not None and out.parent == tmp_path
+    assert [m["i"] for m in _read(out)["tick"]] == [10, 11, 12, 13, 14]
+
+
+def test_weird_input_never_raises(tmp_path: Path) -> None:
+    path = tmp_path / "f.mcap"
+    loop: list = []
+    loop.append(loop)
+    with FlightRecorder(path, max_array_len=4096) as rec:
+        rec.record_tick(huge=np.zeros(2_000_000), big_list=list(range(10_000)), obj=object(), s={1, 2},
+                        c=np.array([1 + 2j]), raw=b"\x00\xff", loop=loop, nested={"a": {"b": [np.nan]}},
+                        keys={(1, 2): 3, None: 4}, text="caf\u00e9 \ud800")
+        rec.record_event("fault", exc=ValueError("boom"))
+        rec.record_tick(t="not a number", state=None)
+    msgs = _read(path)
+    weird, odd = msgs["tick"]
+    assert weird["huge"] == {"truncated": True, "shape": [2_000_000], "dtype": "float64"}
+    assert weird["big_list"] == {"truncated": True, "len": 10_000}
+    assert weird["obj"] == "<unserialisable object>" and weird["s"] == "<unserialisable set>"
+    assert weird["c"] == ["<unserialisable complex>"] and weird["raw"] == "<unserialisable bytes>"
+    assert weird["nested"] == {"a": {"b": [None]}} and weird["keys"] == {"(1, 2)": 3, "None": 4}
+    assert msgs["event"][0]["exc"] == "<unserialisable ValueError>" and odd["t"] == "not a number"
+    st = rec.stats
+    assert st["truncated"] == 2 and st["unserialisable"] >= 6 and st["errors"] == 0
+    assert st["ticks"] == 2 and st["written"] == 3
+
+
+def test_never_blocks_when_queue_full(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path / "f.mcap", queue_size=2)
+    rng = np.random.default_rng(2)
+    for i in range(2000):
+        _tick(rec, i, rng)
+    rec.close()
+    st = rec.stats
+    assert st["written"] + st["dropped"] == 2000 and st["written"] == len(_read(tmp_path / "f.mcap")["tick"])
+    rec.record_tick(after="close")  # neither raises nor reopens the file
+    rec.close()
+    assert rec.stats["ticks"] == 2001
+
+
+def test_record_tick_is_cheap(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    obs, action, targets = rng.normal(size=96), rng.normal(size=NJ), rng.normal(size=NJ)
+    timings = {"wake": 1e-4, "observe": 3e-4, "infer": 2e-3, "send": 5e-5}
+    costs = []
+    with FlightRecorder(tmp_path / "f.mcap", queue_size=4096) as rec:
+        for i in range(2000):
+            t0 = time.perf_counter()
+            rec.record_tick(t=i * 0.02, state="WALK", obs=obs, action=action, targets=targets,
+                            timings=timings, faults=[])
+            costs.append(time.perf_counter() - t0)
+            if i % 50 == 0:
+                time.sleep(0.001)  # let the writer thread run, as between real 50 Hz ticks
+    median_us = float(np.median(costs)) * 1e6
+    print(f"record_tick median {median_us:.1f} us, p99 {np.percentile(costs, 99) * 1e6:.1f} us")
+    assert median_us < 300.0  # target < 100 us; generous for 2 shared cores
