@@ -1,0 +1,157 @@
+"""guidewalk-teleop: send one operator request to a running GuideWalk runtime, or watch its status.
+
+Exit codes: 0 accepted, 1 rejected (the reason is printed), 2 no answer or usage error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from drivers import wire
+from drivers.zenoh_link import DEFAULT_TELEOP_PORT, Keys, loopback_endpoint, open_session
+
+EXIT_ACCEPTED, EXIT_REJECTED, EXIT_NO_ANSWER = 0, 1, 2
+
+
+def query(session: zenoh.Session, key: str, payload: bytes, timeout_s: float) -> dict[str, Any]:
+    """Send one raw request once a queryable matches; the decoded TELEOP_REP body.
+
+    Waiting for a match first means the request is sent exactly once (a goal is never repeated)
+    and a missing server is told apart from a slow one. Raises TimeoutError or WireError.
+    """
+    deadline = time.monotonic() + timeout_s
+    querier = session.declare_querier(key, timeout=timeout_s)
+    try:
+        while not querier.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no teleop server on {key} within {timeout_s:g} s")
+            time.sleep(0.01)
+        for reply in querier.get(payload=payload):
+            if reply.ok is None:
+                raise TimeoutError(f"error reply on {key}: {reply.err.payload.to_string()}")
+            _, msg = wire.decode(reply.ok.payload.to_bytes(), wire.MsgType.TELEOP_REP)
+            if not isinstance(msg.body.get("accepted"), bool) or not isinstance(msg.body.get("reason"), str):
+                raise wire.WireError("bad_reply", "TELEOP_REP without accepted/reason")
+            return msg.body
+    finally:
+        querier.undeclare()
+    raise TimeoutError(f"no reply on {key} within {timeout_s:g} s")
+
+
+def format_status(s: dict[str, Any]) -> str:
+    """One readable line from a status dict (keys: state, pose, goal_distance_m, tick_p99_ms, faults)."""
+    pose = s.get("pose")
+    pose_txt = "(" + ", ".join(_num(v, "{:.2f}") for v in pose) + ")" if isinstance(pose, list) else "-"
+    goal = s.get("goal_distance_m")
+    goal_txt = f"{_num(goal, '{:.1f}')} m" if goal is not None else "none"
+    faults = s.get("faults") or []
+    faults_txt = ", ".join(map(str, faults)) if isinstance(faults, list) and faults else "none"
+    return (f"state {s.get('state', '-')} | pose {pose_txt} | goal {goal_txt} | "
+            f"tick p99 {_num(s.get('tick_p99_ms'), '{:.1f}')} ms | faults: {faults_txt}")
+
+
+def _num(v: Any, fmt: str) -> str:
+    return fmt.format(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+
+def _finite(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return v
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="guidewalk-teleop", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--endpoint", default=loopback_endpoint(DEFAULT_TELEOP_PORT),
+                   help="the runtime's teleop endpoint (default %(default)s)")
+    p.add_argument("--prefix", default="guidewalk", help="key namespace (default %(default)s)")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer (default %(default)s)")
+    p.add_argument("--client", default=f"cli-{os.getpid()}", help="client id (rate limits are per client)")
+    sub = p.add_subparsers(dest="op", required=True)
+    goal = sub.add_parser("goal", help="walk to X Y (m) facing YAW (rad), odometry frame")
+    for name in ("x", "y", "yaw"):
+        goal.add_argument(name, type=_finite, metavar=name.upper())
+    goal.add_argument("--time", type=_finite, dest="time_budget_s", help="time budget in seconds")
+    for op, what in (("cancel", "drop the current goal"), ("estop", "emergency stop"),
+                     ("stand", "stand still"), ("walk", "resume walking"), ("damp", "damp the motors")):
+        sub.add_parser(op, help=what)
+    status = sub.add_parser("status", help="print the latest status")
+    status.add_argument("--follow", action="store_true", help="print a line per update until Ctrl-C")
+    return p
+
+
+def _request_body(args: argparse.Namespace) -> dict[str, Any]:
+    body: dict[str, Any] = {"op": args.op, "client": args.client, "seq": 1}
+    if args.op == "goal":
+        body.update(x=args.x, y=args.y, yaw=args.yaw)
+        if args.time_budget_s is not None:
+            body["time_budget_s"] = args.time_budget_s
+    return body
+
+
+def _follow(session: zenoh.Session, keys: Keys, timeout_s: float) -> int:
+    sub = session.declare_subscriber(keys.status, zenoh.handlers.FifoChannel(16))
+    decoder = wire.Decoder("teleop status", wire.MsgType.STATUS)
+    start, last, stale_said = time.monotonic(), None, False
+    try:
+        while True:
+            sample = sub.try_recv()
+            out = decoder(sample.payload.to_bytes()) if sample is not None else None
+            now = time.monotonic()
+            if out is not None:
+                print(format_status(out[1].body), flush=True)
+                last, stale_said = now, False
+                continue
+            if last is None and now - start > timeout_s:
+                print(f"no status on {keys.status} within {timeout_s:g} s", file=sys.stderr)
+                return EXIT_NO_ANSWER
+            if last is not None and now - last > 1.0 and not stale_said:
+                print(f"(no status update for {now - last:.1f} s)", flush=True)
+                stale_said = True
+            time.sleep(0.02)
+    except KeyboardInterrupt:
+        return EXIT_ACCEPTED
+    finally:
+        sub.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    keys = Keys(args.prefix)
+    try:
+        session = open_session(connect=[args.endpoint])
+    except ValueError as e:  # a malformed --endpoint
+        print(e, file=sys.stderr)
+        return EXIT_NO_ANSWER
+    try:
+        if args.op == "status" and args.follow:
+            return _follow(session, keys, args.timeout)
+        payload = wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, _request_body(args)), 1)
+        try:
+            rep = query(session, keys.teleop, payload, args.timeout)
+        except (TimeoutError, wire.WireError) as e:
+            print(f"no answer: {e}", file=sys.stderr)
+            return EXIT_NO_ANSWER
+        if not rep["accepted"]:
+            print(f"rejected: {rep['reason']}", file=sys.stderr)
+            return EXIT_REJECTED
+        if args.op == "status":
+            print(json.dumps(rep.get("status"), indent=2, sort_keys=True))
+        else:
+            print(f"accepted: {rep['reason']}")
+        return EXIT_ACCEPTED
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
