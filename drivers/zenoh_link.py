@@ -99,14 +99,24 @@ def realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      congestion_control=zenoh.CongestionControl.DROP)
 
 
-def request(session: zenoh.Session, key: str, body: dict, timeout_s: float = 5.0) -> dict:
-    """One JSON request/reply over a zenoh queryable (emulator control, teleop); raises on no answer."""
+def request_raw(session: zenoh.Session, key: str, payload: bytes, reply_type, timeout_s: float = 5.0) -> dict:
+    """Send one already-encoded request to a queryable (once) and decode the first good reply's JSON body.
+
+    Raises TimeoutError when nobody answers within ``timeout_s``, ``WireError`` on a malformed reply.
+    """
     from drivers import wire
 
-    data = wire.encode(wire.JsonMsg(wire.MsgType.CONTROL_REQ, body), 0)
-    for reply in session.get(key, payload=data, timeout=timeout_s):
+    for reply in session.get(key, payload=payload, timeout=timeout_s):
         if reply.ok is None:
             continue
-        _, msg = wire.decode(reply.ok.payload.to_bytes(), wire.MsgType.CONTROL_REP)
+        _, msg = wire.decode(reply.ok.payload.to_bytes(), reply_type)
         return msg.body
-    raise TimeoutError(f"no reply on {key} within {timeout_s} s")
+    raise TimeoutError(f"no reply on {key} within {timeout_s:g} s")
+
+
+def request(session: zenoh.Session, key: str, body: dict, timeout_s: float = 5.0, kind: str = "CONTROL") -> dict:
+    """One JSON request/reply (``kind`` CONTROL for the emulator, TELEOP for the runtime)."""
+    from drivers import wire
+
+    data = wire.encode(wire.JsonMsg(wire.MsgType[f"{kind}_REQ"], body), 0)
+    return request_raw(session, key, data, wire.MsgType[f"{kind}_REP"], timeout_s)

@@ -15,34 +15,17 @@ from typing import Any
 import zenoh
 
 from drivers import wire
-from drivers.zenoh_link import DEFAULT_TELEOP_PORT, Keys, loopback_endpoint, open_session
+from drivers.zenoh_link import DEFAULT_TELEOP_PORT, Keys, loopback_endpoint, open_session, request_raw
 
 EXIT_ACCEPTED, EXIT_REJECTED, EXIT_NO_ANSWER = 0, 1, 2
 
 
 def query(session: zenoh.Session, key: str, payload: bytes, timeout_s: float) -> dict[str, Any]:
-    """Send one raw request once a queryable matches; the decoded TELEOP_REP body.
-
-    Waiting for a match first means the request is sent exactly once (a goal is never repeated)
-    and a missing server is told apart from a slow one. Raises TimeoutError or WireError.
-    """
-    deadline = time.monotonic() + timeout_s
-    querier = session.declare_querier(key, timeout=timeout_s)
-    try:
-        while not querier.matching_status.matching:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no teleop server on {key} within {timeout_s:g} s")
-            time.sleep(0.01)
-        for reply in querier.get(payload=payload):
-            if reply.ok is None:
-                raise TimeoutError(f"error reply on {key}: {reply.err.payload.to_string()}")
-            _, msg = wire.decode(reply.ok.payload.to_bytes(), wire.MsgType.TELEOP_REP)
-            if not isinstance(msg.body.get("accepted"), bool) or not isinstance(msg.body.get("reason"), str):
-                raise wire.WireError("bad_reply", "TELEOP_REP without accepted/reason")
-            return msg.body
-    finally:
-        querier.undeclare()
-    raise TimeoutError(f"no reply on {key} within {timeout_s:g} s")
+    """Send one raw request (once: a goal is never repeated); the decoded TELEOP_REP body."""
+    body = request_raw(session, key, payload, wire.MsgType.TELEOP_REP, timeout_s)
+    if not isinstance(body.get("accepted"), bool) or not isinstance(body.get("reason"), str):
+        raise wire.WireError("bad_reply", "TELEOP_REP without accepted/reason")
+    return body
 
 
 def format_status(s: dict[str, Any]) -> str:

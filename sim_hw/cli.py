@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -36,6 +37,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--snapshot", metavar="PNG", help="render the scene with the robot at home to PNG and exit")
     p.add_argument("--viewer", action="store_true", help="open the interactive MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the parent process dies (set by guidewalk-run for its child emulator)")
     return p.parse_args(argv)
 
 
@@ -72,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     emu.start()
     t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
+    parent = os.getppid()
     viewer = None
     if args.viewer:
         import mujoco.viewer
@@ -79,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         viewer = mujoco.viewer.launch_passive(emu.sim.model, emu.sim.data)
     try:
         while not stop.is_set() and time.monotonic() < t_end:
+            if args.exit_with_parent and os.getppid() != parent:
+                break
             if viewer is not None:
                 viewer.sync()
             if not args.quiet:

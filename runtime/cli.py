@@ -1,0 +1,341 @@
+"""``guidewalk-run``: the GuideWalk runtime (on the robot, or ``--sim`` against the MuJoCo emulator).
+
+The control loop runs in its own hard-timed thread; the asyncio loop here runs the slow tasks:
+the live status line, the systemd watchdog, teleop, trajectory logging and the stop conditions
+(goal reached, fall, ``--duration``, Ctrl-C/SIGTERM). Whatever ends the run, the robot is left
+damped and the run folder (summary.json, trajectory.png, jitter.png, flight.mcap) is written.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.robot import ROBOT
+from runtime.config import RuntimeConfig, config_dict, load_config
+from runtime.control import ControlLoop, Goal
+from runtime.state_machine import Mode
+
+log = logging.getLogger("guidewalk")
+
+DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policy" / "weights" / "student.pt"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="guidewalk-run", description=__doc__)
+    p.add_argument("--sim", action="store_true", help="hardware-in-the-loop against guidewalk-sim-hw")
+    p.add_argument("--connect", metavar="ENDPOINT", help="use a running emulator (tcp/127.0.0.1:PORT) instead of a child")
+    p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
+    p.add_argument("--scene", default="course", help="emulator scene (--sim)")
+    p.add_argument("--goal", metavar="X,Y,YAW", help="walk to this goal once standing (odometry frame)")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")
+    p.add_argument("--policy", type=Path, default=None, help=f"exported student (default {DEFAULT_POLICY.name} if installed)")
+    p.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
+    p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
+    p.add_argument("--teleop-endpoint", default=None,
+                   help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
+    p.add_argument("--no-status", action="store_true", help="no live status line")
+    p.add_argument("--print-service", action="store_true", help="print a systemd unit for this runtime and exit")
+    return p.parse_args(argv)
+
+
+def parse_goal(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--goal must be X,Y,YAW (three numbers), got {text!r}") from None
+    if not all(np.isfinite([x, y, yaw])):
+        raise ValueError("--goal must be finite")
+    return x, y, yaw
+
+
+def load_student(path: Path | None):
+    """The exported student, verified; None (STAND only) when none is installed."""
+    from policy.export import ContractError, load_policy
+
+    target = path or DEFAULT_POLICY
+    if path is None and not target.exists():
+        print("guidewalk-run: no trained policy installed (policy/weights/student.pt is absent): STAND only.")
+        return None
+    try:
+        return load_policy(target)
+    except ContractError as e:
+        raise SystemExit(f"guidewalk-run: refusing to arm: {e}") from None
+
+
+class Run:
+    """One runtime session: links, control loop, slow tasks, and the run folder at the end."""
+
+    def __init__(self, args: argparse.Namespace, cfg: RuntimeConfig):
+        self.args, self.cfg = args, cfg
+        self.events: list[dict] = []
+        self.trajectory: list[tuple[float, float, float, float]] = []
+        self.t0 = time.monotonic()
+        self.stop_reason = ""
+
+    def event(self, kind: str, data: dict) -> None:
+        self.events.append({"t": round(time.monotonic() - self.t0, 3), "kind": kind, **data})
+        if getattr(self, "recorder", None) is not None:
+            self.recorder.record_event(kind, **data)
+        log.info("%s %s", kind, data)
+
+    async def main(self) -> int:
+        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
+        from runtime.policy_runner import PolicyRunner
+        from runtime.recorder import FlightRecorder
+        from runtime.sim_link import start_emulator
+        from runtime.systemd import SdNotifier, WatchdogPinger
+
+        args = self.args
+        goal = parse_goal(args.goal)
+        policy = load_student(args.policy)
+        runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
+        from drivers.zenoh_link import DEFAULT_TELEOP_PORT, loopback_endpoint, open_session
+
+        # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
+        self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
+        self.teleop_session = open_session(listen=[self.teleop_endpoint])
+        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect)
+        self.link = link
+        bus, imu = ZenohJointBus(link.session, link.keys), ZenohImu(link.session, link.keys)
+        gt = ZenohGroundTruthPose(link.session, link.keys)
+        for part in (bus, imu, gt):
+            part.start()
+        args.out.mkdir(parents=True, exist_ok=True)
+        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
+        self.notifier = SdNotifier()
+        self.pinger = WatchdogPinger(self.notifier)
+        loop = ControlLoop(self.cfg, bus, imu, pose=gt, policy=runner, recorder=self.recorder, on_event=self.event)
+        self.loop = loop
+        teleop = self.start_teleop(loop, link.keys)
+        try:
+            self.preflight(bus, imu, runner, gt)
+            loop.start()
+            self.notifier.ready()
+            self.t0 = time.monotonic()  # --duration and the trajectory clock count from arming
+            loop.request("stand", "boot")
+            return await self.supervise(loop, goal)
+        finally:
+            self.notifier.stopping()
+            loop.request("damp", "shutdown")
+            await asyncio.sleep(0.1)
+            loop.stop()
+            self.recorder.close()
+            self.write_run_folder(loop)
+            self.notifier.close()
+            teleop.stop()
+            self.teleop_session.close()
+            for part in (bus, imu, gt):
+                part.stop()
+            link.close()
+
+    def start_teleop(self, loop: ControlLoop, keys):
+        from runtime.teleop import TeleopBounds, TeleopServer
+
+        def handle(req) -> tuple[bool, str]:
+            self.event("teleop", {"op": req.op, "client": req.client, "seq": req.seq})
+            if req.op == "estop":
+                loop.estop()
+                return True, "e-stop"
+            if req.op == "goal":
+                if loop.policy is None:
+                    return False, "no trained policy installed: STAND only"
+                budget = req.time_budget_s or self.cfg.default_time_budget_s
+                loop.set_goal(Goal(req.x, req.y, req.yaw, budget, time.monotonic()))
+                loop.request("walk", f"teleop goal from {req.client}")
+                return True, "goal set"
+            if req.op == "cancel":
+                loop.set_goal(None)
+                loop.request("stand", f"cancel from {req.client}")
+                return True, "goal cancelled"
+            if req.op == "walk" and loop.policy is None:
+                return False, "no trained policy installed: STAND only"
+            loop.request(req.op, f"teleop {req.client}")
+            return True, f"{req.op} queued for the next tick"
+
+        def status() -> dict:
+            st = loop.state
+            late = loop.stats.lateness_ms(last=250)
+            return {"state": st.mode, "reason": st.reason, "pose": list(st.pose), "goal_distance_m": st.goal_distance,
+                    "tick_p99_ms": float(np.percentile(late, 99)) if len(late) else None, "ticks": st.ticks,
+                    "overruns": loop.stats.overruns, "faults": st.faults[-5:], "fell": st.fell}
+
+        server = TeleopServer(self.teleop_session, keys, TeleopBounds(), handle, status, lambda: loop.state.pose)
+        server.start()
+        self.event("teleop_server", {"endpoint": self.teleop_endpoint})
+        return server
+
+    def preflight(self, bus, imu, runner, pose) -> None:
+        deadline = time.monotonic() + 5.0
+        while (bus.latest() is None or imu.latest() is None) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        checks = {"joint_state": bus.latest() is not None, "imu": imu.latest() is not None,
+                  "odometry": pose.latest() is not None,
+                  "joint_count": bus.latest() is not None and len(bus.latest().q) == ROBOT.num_joints,
+                  "policy": "verified" if runner is not None else "none installed: STAND only",
+                  "odometry_source": pose.label}
+        self.event("preflight", checks)
+        if not (checks["joint_state"] and checks["imu"] and checks["joint_count"]):
+            raise SystemExit(f"guidewalk-run: preflight failed: {checks}")
+
+    async def supervise(self, loop: ControlLoop, goal: tuple[float, float, float] | None) -> int:
+        args = self.args
+        stop = asyncio.Event()
+        aio = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            aio.add_signal_handler(sig, lambda s=sig: (setattr(self, "stop_reason", s.name), stop.set()))
+        harness_released = walk_requested = False
+        stand_since = None
+        while not stop.is_set():
+            st = loop.state
+            now = time.monotonic()
+            self.trajectory.append((now - self.t0, *st.pose))
+            if st.mode == Mode.STAND.value:
+                stand_since = stand_since or now
+                if not harness_released and now - stand_since > 0.5:
+                    self.link.control("release_harness")
+                    harness_released = True
+                    self.event("harness", {"released": True})
+                if goal and not walk_requested and harness_released and now - stand_since > 1.5:
+                    budget = args.time_budget or self.cfg.default_time_budget_s
+                    loop.set_goal(Goal(*goal, budget_s=budget, t_set=now))
+                    loop.request("walk", "goal from command line")
+                    walk_requested = True
+            else:
+                stand_since = None
+            self.pinger.tick(loop.alive and st.healthy)
+            if len(self.trajectory) % 10 == 0:
+                self.notifier.status(self.status_line(loop))
+            if not args.no_status:
+                if sys.stdout.isatty():
+                    print("\r" + self.status_line(loop), end="", flush=True)
+                elif len(self.trajectory) % 20 == 0:  # logs and pipes: one line every 2 s
+                    print(self.status_line(loop), flush=True)
+            if st.goal_reached and st.mode == Mode.STAND.value:
+                self.stop_reason = "goal reached"
+                break
+            if st.fell or (st.mode == Mode.DAMP.value and harness_released):
+                self.stop_reason = "fall" if st.fell else f"damped: {st.reason}"
+                break
+            if not loop.alive:
+                self.stop_reason = "control loop died"
+                break
+            if args.duration and now - self.t0 >= args.duration:
+                self.stop_reason = "duration"
+                break
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=0.1)
+            except asyncio.TimeoutError:
+                pass
+        if not args.no_status:
+            print()
+        self.event("stop", {"reason": self.stop_reason})
+        return 0 if not loop.state.fell else 1
+
+    def status_line(self, loop: ControlLoop) -> str:
+        st, s = loop.state, loop.stats
+        late = s.lateness_ms(last=250)
+        p99 = f"{np.percentile(late, 99):.2f}" if len(late) else "-"
+        goal = f"{st.goal_distance:.2f} m" if st.goal_distance is not None else "-"
+        x, y, yaw = st.pose
+        return (f"{st.mode:7s} | t {time.monotonic() - self.t0:6.1f} s | pose ({x:5.2f}, {y:5.2f}, {yaw:5.2f}) | "
+                f"goal {goal} | tick p99 {p99} ms | overruns {s.overruns} | faults {len(st.faults)}")
+
+    def write_run_folder(self, loop: ControlLoop) -> None:
+        out = self.args.out
+        out.mkdir(parents=True, exist_ok=True)
+        st = loop.state
+        traj = np.array(self.trajectory) if self.trajectory else np.zeros((0, 4))
+        path_len = float(np.linalg.norm(np.diff(traj[:, 1:3], axis=0), axis=1).sum()) if len(traj) > 1 else 0.0
+        summary = {**loop.stats.summary(), "final_state": st.mode, "fell": st.fell, "goal_reached": st.goal_reached,
+                   "time_to_goal_s": st.time_to_goal_s, "path_length_m": round(path_len, 3),
+                   "min_obstacle_distance_m": None, "stop_reason": self.stop_reason, "faults": st.faults,
+                   "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
+                   "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
+                   "recorder": self.recorder.stats, "config": config_dict(self.cfg)}
+        if self.args.sim and len(traj):
+            from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene
+
+            scene = build_scene(self.args.scene, seed=self.args.seed)
+            if scene.obstacles():
+                summary["min_obstacle_distance_m"] = round(float(scene.distance_to_obstacles(traj[:, 1], traj[:, 2]).min()), 3)
+            plot_trajectory(scene, traj, out / "trajectory.png", parse_goal(self.args.goal))
+        loop.stats.histogram_png(str(out / "jitter.png"))
+        (out / "events.json").write_text(json.dumps(self.events, indent=1, default=str))
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        print(f"run folder: {out} ({self.stop_reason})")
+
+
+def plot_trajectory(scene, traj: np.ndarray, path: Path, goal) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.transforms import Affine2D
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for o in scene.obstacles():
+        if hasattr(o, "half_size"):
+            (cx, cy, _), (hx, hy, _) = o.center, o.half_size
+            r = Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="#c0703f")
+            r.set_transform(Affine2D().rotate_around(cx, cy, o.euler[2]) + ax.transData)
+            ax.add_patch(r)
+        else:
+            ax.add_patch(Circle(o.center, o.radius, color="#c0703f"))
+    for b in scene.boxes:
+        if b.kind == "terrain":
+            (cx, cy, _), (hx, hy, _) = b.center, b.half_size
+            ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="#9aa5b1", alpha=0.5))
+    ax.plot(traj[:, 1], traj[:, 2], color="#1f4e8c", lw=2, label="base (ground truth)")
+    ax.plot(*traj[0, 1:3], "go", label="start")
+    if goal:
+        ax.plot(goal[0], goal[1], "r*", ms=14, label="goal")
+    ax.set_aspect("equal")
+    xmin, xmax, ymin, ymax = scene.extent
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper left")
+    ax.set_title(f"guidewalk-run --sim: {scene.name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = load_config(args.config)
+        parse_goal(args.goal)
+    except ValueError as e:
+        print(f"guidewalk-run: {e}", file=sys.stderr)
+        return 2
+    if args.print_service:
+        from runtime.systemd import render_unit
+
+        print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config /etc/guidewalk/runtime.json",
+                          user=None, fifo_priority=80, cpu_affinity="2-3"))
+        return 0
+    if not args.sim:
+        print("guidewalk-run: the robot drivers (CAN joint bus, Livox, depth camera) are not wired into the "
+              "runtime yet; use --sim", file=sys.stderr)
+        return 2
+    return asyncio.run(Run(args, cfg).main())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

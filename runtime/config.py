@@ -1,0 +1,106 @@
+"""Runtime configuration: one validated dataclass tree, loadable from a JSON robot config file."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+WatchdogAction = Literal["hold", "stop_walking", "damp"]
+
+
+@dataclass
+class InputWatchdog:
+    max_age_ms: float
+    action: WatchdogAction
+
+
+@dataclass
+class WatchdogConfig:
+    joint_state: InputWatchdog = field(default_factory=lambda: InputWatchdog(50.0, "damp"))
+    imu: InputWatchdog = field(default_factory=lambda: InputWatchdog(50.0, "damp"))
+    odometry: InputWatchdog = field(default_factory=lambda: InputWatchdog(300.0, "stop_walking"))
+    elevation_map: InputWatchdog = field(default_factory=lambda: InputWatchdog(500.0, "stop_walking"))
+    depth: InputWatchdog = field(default_factory=lambda: InputWatchdog(300.0, "stop_walking"))
+    teleop_goal: InputWatchdog = field(default_factory=lambda: InputWatchdog(120000.0, "hold"))
+
+
+@dataclass
+class SafetyConfig:
+    max_tilt_rad: float = 0.8  # fall: base tilt beyond this -> DAMP
+    min_base_height_m: float = 0.45  # fall: base below this above the terrain (when odometry knows it)
+    max_target_rate_rad_s: float = 12.0  # rate limit on joint targets
+    joint_limit_margin_rad: float = 0.02
+    damping_kd_scale: float = 1.0  # DAMP uses kd = scale * policy kd, kp = 0
+    overruns_to_damp: int = 5  # consecutive late ticks -> DAMP
+    overrun_ms: float = 5.0  # a tick whose work ends this late after its deadline is an overrun
+
+
+@dataclass
+class RuntimeConfig:
+    rate_hz: float = 50.0
+    spin_us: float = 1500.0  # sleep until this long before the deadline, then spin
+    standup_s: float = 3.0
+    blend_s: float = 0.5  # stand <-> walk target/gain blend
+    goal_tolerance_m: float = 0.5
+    goal_heading_tolerance_rad: float = 0.5
+    default_time_budget_s: float = 30.0
+    torch_threads: int = 1
+    rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
+    cpu_affinity: list[int] | None = None
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    watchdogs: WatchdogConfig = field(default_factory=WatchdogConfig)
+
+    def validate(self) -> None:
+        if not (10.0 <= self.rate_hz <= 500.0):
+            raise ValueError(f"rate_hz {self.rate_hz} outside [10, 500]")
+        if not (0.0 <= self.spin_us < 1e6 / self.rate_hz):
+            raise ValueError("spin_us must be within one tick period")
+        if not (0.5 <= self.standup_s <= 20.0) or not (0.05 <= self.blend_s <= 5.0):
+            raise ValueError("standup_s in [0.5, 20], blend_s in [0.05, 5]")
+        s = self.safety
+        if not (0.1 <= s.max_tilt_rad <= 1.5) or s.overruns_to_damp < 1 or s.max_target_rate_rad_s <= 0:
+            raise ValueError("safety: max_tilt_rad in [0.1, 1.5], overruns_to_damp >= 1, max_target_rate > 0")
+        for f in fields(self.watchdogs):
+            w: InputWatchdog = getattr(self.watchdogs, f.name)
+            if w.action not in ("hold", "stop_walking", "damp") or not (1.0 <= w.max_age_ms <= 1e7):
+                raise ValueError(f"watchdog {f.name}: action in hold/stop_walking/damp, max_age_ms in [1, 1e7]")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if name in known else None
+        if is_dataclass(default) and isinstance(value, dict):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def load_config(path: str | Path | None) -> RuntimeConfig:
+    """Defaults, overridden by a JSON file if given; raises ValueError naming the bad key."""
+    if path is None:
+        cfg = RuntimeConfig()
+    else:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read runtime config {path}: {e}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: the config must be a JSON object")
+        cfg = _build(RuntimeConfig, data, str(path))
+    cfg.validate()
+    return cfg
+
+
+def config_dict(cfg: RuntimeConfig) -> dict[str, Any]:
+    return asdict(cfg)

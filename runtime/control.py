@@ -1,0 +1,291 @@
+"""The hard-timed control loop: a dedicated thread ticking on absolute deadlines.
+
+Each tick: wake (sleep until ``spin_us`` before the deadline, then spin), observe (latest joint
+state, IMU, pose and exteroception; watchdogs; fall check), decide (state machine, policy in
+WALK), filter (safety layer), send. Wake, observe, infer and send times are recorded per tick.
+A tick that wakes later than ``overrun_ms`` re-sends the last safe command instead of computing;
+``overruns_to_damp`` consecutive ones damp the robot. Deadlines advance by whole periods, never by
+"now + period", so there is no drift.
+
+High-rate I/O lives in the drivers' own threads; this thread only reads their latest values.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from drivers.joint_bus import JointBus, JointCommand
+from drivers.robot import ROBOT, RobotDescription
+from policy.contract import pose_command
+from runtime.config import RuntimeConfig
+from runtime.policy_runner import PolicyRunner
+from runtime.safety import SafetyLayer, check_watchdogs
+from runtime.state_machine import Mode, StateMachine
+from runtime.timing import TickStats
+
+log = logging.getLogger(__name__)
+
+
+class ImuSource(Protocol):
+    def latest(self) -> tuple[int, int, Any] | None: ...
+
+
+class PoseSource(Protocol):
+    label: str
+
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None: ...
+
+
+class ExteroSource(Protocol):
+    """Height scan (encoded, 187) and depth (18x32, transformed) for the policy, with their stamps."""
+
+    def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None: ...
+
+    def depth(self) -> tuple[int, np.ndarray] | None: ...
+
+
+@dataclass
+class Goal:
+    x: float
+    y: float
+    yaw: float
+    budget_s: float
+    t_set: float  # monotonic seconds
+
+
+def quat_gravity_yaw(quat: np.ndarray) -> tuple[np.ndarray, float]:
+    """Projected gravity in the body frame and yaw from a wxyz quaternion."""
+    w, x, y, z = quat
+    gravity = -np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    return gravity, yaw
+
+
+@dataclass
+class LoopState:
+    """What the slow tasks (status, teleop, telemetry) read; written by the control thread only."""
+
+    mode: str = Mode.PASSIVE.value
+    reason: str = "boot"
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    goal_distance: float | None = None
+    faults: list[str] = field(default_factory=list)
+    ticks: int = 0
+    healthy: bool = True
+    goal_reached: bool = False
+    time_to_goal_s: float | None = None
+    fell: bool = False
+
+
+class ControlLoop:
+    def __init__(self, cfg: RuntimeConfig, bus: JointBus, imu: ImuSource, pose: PoseSource | None = None,
+                 extero: ExteroSource | None = None, policy: PolicyRunner | None = None,
+                 recorder: Any | None = None, robot: RobotDescription = ROBOT,
+                 on_event: Callable[[str, dict], None] | None = None):
+        cfg.validate()
+        self.cfg, self.bus, self.imu, self.pose_src, self.extero = cfg, bus, imu, pose, extero
+        self.policy, self.recorder, self.robot = policy, recorder, robot
+        self.safety = SafetyLayer(cfg.safety, robot)
+        self.sm = StateMachine(cfg, robot, policy_available=policy is not None)
+        self.stats = TickStats()
+        self.state = LoopState()
+        self.on_event = on_event or (lambda kind, data: None)
+        self._requests: list[tuple[str, str]] = []
+        self._req_lock = threading.Lock()
+        self._estop = threading.Event()
+        self._stop = threading.Event()
+        self._goal: Goal | None = None
+        self._goal_lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._last_cmd: JointCommand | None = None
+        self._consecutive_overruns = 0
+        self._walk_started: float | None = None
+        self.required_inputs = {"joint_state", "imu"}
+        self.rt_report: dict | None = None
+
+    # --- thread-safe API for the slow side ---------------------------------------------------
+    def request(self, op: str, reason: str = "") -> None:
+        with self._req_lock:
+            self._requests.append((op, reason))
+
+    def estop(self) -> None:
+        """Highest priority: checked first by the very next tick."""
+        self._estop.set()
+
+    def set_goal(self, goal: Goal | None) -> None:
+        with self._goal_lock:
+            self._goal = goal
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="control-50Hz", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._send_damping("stopped")
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # --- the loop ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        from runtime.systemd import request_realtime
+
+        self.rt_report = request_realtime(self.cfg.rt_priority, self.cfg.cpu_affinity)
+        self.on_event("realtime", self.rt_report)
+        period = self.cfg.period_s
+        spin = self.cfg.spin_us * 1e-6
+        deadline = time.monotonic() + period
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if deadline - now > spin:
+                    time.sleep(deadline - now - spin)
+                while time.monotonic() < deadline:
+                    pass
+                wake = time.monotonic()
+                lateness = wake - deadline
+                if lateness * 1e3 > self.cfg.safety.overrun_ms:
+                    self._overrun(lateness)
+                else:
+                    self._consecutive_overruns = 0
+                    self._tick(wake, lateness)
+                deadline += period
+                behind = time.monotonic() - deadline
+                if behind > 0:  # skip whole missed periods, keep the phase
+                    deadline += (int(behind / period) + 1) * period
+        except Exception as e:  # never leave the robot driven by a dead loop
+            log.exception("control loop crashed")
+            self.state.healthy = False
+            self.state.faults.append(f"control loop crashed: {type(e).__name__}: {e}")
+            self._send_damping("crash")
+
+    def _overrun(self, lateness: float) -> None:
+        self._consecutive_overruns += 1
+        self.stats.overrun(lateness)
+        if self._last_cmd is not None:
+            self.bus.send(self._last_cmd)  # hold the last targets
+        if self._consecutive_overruns >= self.cfg.safety.overruns_to_damp and self.sm.mode != Mode.DAMP:
+            self._fault(f"{self._consecutive_overruns} consecutive overruns", time.monotonic(), None)
+
+    def _fault(self, reason: str, t: float, q: np.ndarray | None) -> None:
+        self.sm.request("damp", t, q if q is not None else np.zeros(self.robot.num_joints), reason)
+        self.state.faults.append(reason)
+        self.on_event("fault", {"reason": reason})
+        if self.recorder is not None:  # the dump writes a file: keep it off the control thread
+            threading.Thread(target=self.recorder.dump, args=(reason,), name="fault-dump", daemon=True).start()
+
+    def _send_damping(self, reason: str) -> None:
+        cmd = self.safety.damping()
+        self.bus.send(cmd)
+        self._last_cmd = cmd
+
+    def _tick(self, wake: float, lateness: float) -> None:
+        now_ns = time.monotonic_ns()
+        sm = self.sm
+        # -- observe
+        js = self.bus.latest()
+        imu = self.imu.latest()
+        pose = self.pose_src.latest() if self.pose_src is not None else None
+        ages = {"joint_state": None if js is None else (now_ns - js.stamp_ns) / 1e6,
+                "imu": None if imu is None else (now_ns - imu[0]) / 1e6,
+                "odometry": None if pose is None else (now_ns - pose[0]) / 1e6}
+        q = js.q if js is not None else np.zeros(self.robot.num_joints)
+        gravity, yaw = (quat_gravity_yaw(imu[2].quat) if imu is not None else (np.array([0, 0, -1.0]), 0.0))
+        base_pos = pose[1] if pose is not None else None
+        if pose is not None:
+            _, yaw = quat_gravity_yaw(pose[2])
+            self.state.pose = (float(base_pos[0]), float(base_pos[1]), yaw)
+        t_obs = time.monotonic()
+        # -- decide: e-stop first, then watchdogs, falls, requests
+        if self._estop.is_set():
+            self._estop.clear()
+            if sm.mode != Mode.DAMP:
+                self._fault("e-stop", wake, q)
+        required = set(self.required_inputs)
+        if sm.mode == Mode.WALK:
+            required |= {"odometry"}
+        verdict = check_watchdogs(self.cfg.watchdogs, ages, required)
+        if verdict.action == "damp" and sm.mode not in (Mode.DAMP, Mode.PASSIVE):
+            self._fault("stale input: " + ", ".join(f"{k} {v:.0f} ms" for k, v in verdict.stale.items()), wake, q)
+        elif verdict.action == "stop_walking" and sm.mode == Mode.WALK:
+            sm.request("stand", wake, q, "stale input: " + ", ".join(verdict.stale))
+        if imu is not None and sm.mode in (Mode.STAND, Mode.WALK, Mode.STANDUP):
+            fall = self.safety.fallen(gravity, None)
+            if fall is not None:
+                self.state.fell = True
+                self._fault("fall: " + fall, wake, q)
+        with self._req_lock:
+            requests, self._requests = self._requests, []
+        for op, reason in requests:
+            if js is None and op == "stand":
+                self.on_event("rejected", {"op": op, "reason": "no joint state yet"})
+                continue
+            ok, why = sm.request(op, wake, q, reason)
+            self.on_event("request", {"op": op, "accepted": ok, "reason": why})
+            if ok and op == "stand" and sm.mode == Mode.STANDUP:
+                self.safety.reset(q)
+            if ok and op == "walk" and self.policy is not None:
+                self.policy.reset()
+                self._walk_started = wake
+        # -- infer
+        policy_targets = None
+        if sm.mode == Mode.WALK and self.policy is not None:
+            policy_targets = self._policy_targets(js, imu, base_pos, yaw, gravity, wake)
+        t_inf = time.monotonic()
+        c = self.policy.contract if self.policy is not None else None
+        cmd = sm.command(wake, q, policy_targets, None if c is None else np.asarray(c.kp),
+                         None if c is None else np.asarray(c.kd))
+        if sm.mode not in (Mode.DAMP, Mode.PASSIVE):
+            cmd = self.safety.filter(cmd, q, self.cfg.period_s)
+        # -- send
+        self.bus.send(cmd)
+        self._last_cmd = cmd
+        t_send = time.monotonic()
+        s2c = None if js is None else (time.monotonic_ns() - js.stamp_ns) / 1e6
+        self.stats.tick(lateness, t_obs - wake, t_inf - t_obs, t_send - t_inf, s2c)
+        st = self.state
+        st.mode, st.reason, st.ticks = sm.mode.value, sm.reason, st.ticks + 1
+        if self.recorder is not None:
+            self.recorder.record_tick(t=wake, state=sm.mode.value, q=q, targets=cmd.q, kp=cmd.kp,
+                                      action=None if self.policy is None else self.policy.last_action,
+                                      lateness_ms=lateness * 1e3, observe_ms=(t_obs - wake) * 1e3,
+                                      infer_ms=(t_inf - t_obs) * 1e3, send_ms=(t_send - t_inf) * 1e3,
+                                      pose=st.pose, faults=st.faults[-1:] if st.faults else [])
+
+    def _policy_targets(self, js, imu, base_pos, yaw, gravity, t: float) -> np.ndarray | None:
+        with self._goal_lock:
+            goal = self._goal
+        if goal is None or base_pos is None or self.extero is None:
+            self.sm.request("stand", t, js.q, "no goal" if goal is None else "no pose/exteroception")
+            return None
+        scan = self.extero.height_scan(base_pos, yaw)
+        depth = self.extero.depth()
+        if scan is None or depth is None:
+            self.sm.request("stand", t, js.q, "exteroception unavailable")
+            return None
+        dist = float(np.hypot(goal.x - base_pos[0], goal.y - base_pos[1]))
+        self.state.goal_distance = dist
+        time_left = goal.budget_s - (t - goal.t_set)
+        if dist < self.cfg.goal_tolerance_m:
+            self.state.goal_reached = True
+            self.state.time_to_goal_s = t - goal.t_set
+            self.on_event("goal_reached", {"distance": dist, "time_s": t - goal.t_set})
+            self.set_goal(None)
+            self.sm.request("stand", t, js.q, "goal reached")
+            return None
+        cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
+        n = len(self.policy.contract.joint_names)
+        action = self.policy.infer(pose_cmd=cmd, base_ang_vel=imu[2].gyro[None], projected_gravity=gravity[None],
+                                   joint_pos=js.q[None, :n], joint_vel=js.qd[None, :n],
+                                   time_left=np.array([max(time_left, 0.0)]), height_scan=scan[1][None],
+                                   depth=depth[1][None])
+        return self.policy.targets(action)

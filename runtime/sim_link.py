@@ -1,0 +1,66 @@
+"""The hardware-in-the-loop side of ``guidewalk-run --sim``: start or connect to the emulator."""
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SimLink:
+    session: zenoh.Session
+    keys: Keys
+    endpoint: str
+    child: subprocess.Popen | None = None
+
+    def control(self, op: str, **kw) -> dict:
+        rep = request(self.session, self.keys.sim_control, {"op": op, **kw}, timeout_s=10.0)
+        if not rep.get("ok"):
+            raise RuntimeError(f"emulator refused {op}: {rep.get('error')}")
+        return rep
+
+    def close(self) -> None:
+        self.session.close()
+        if self.child is not None and self.child.poll() is None:
+            self.child.terminate()
+            try:
+                self.child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.child.kill()
+
+
+def start_emulator(scene: str, seed: int, latency_ms: float, prefix: str, connect: str | None = None,
+                   harness: bool = True, wait_s: float = 30.0, extra_args: list[str] | None = None) -> SimLink:
+    """Spawn ``guidewalk-sim-hw`` as a child on a free loopback port (or connect to ``connect``) and wait for it."""
+    child = None
+    if connect is None:
+        endpoint = loopback_endpoint(free_port())
+        args = [sys.executable, "-m", "sim_hw.cli", "--scene", scene, "--seed", str(seed), "--endpoint", endpoint,
+                "--prefix", prefix, "--latency-ms", str(latency_ms), "--quiet", "--exit-with-parent", *(extra_args or [])]
+        if harness:
+            args.append("--harness")
+        child = subprocess.Popen(args)
+    else:
+        endpoint = connect
+    session = open_session(connect=[endpoint])
+    link = SimLink(session, Keys(prefix), endpoint, child)
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            link.control("ping")
+            return link
+        except (TimeoutError, RuntimeError):
+            if child is not None and child.poll() is not None:
+                link.close()
+                raise RuntimeError(f"the emulator exited with code {child.returncode} during start-up") from None
+            if time.monotonic() > deadline:
+                link.close()
+                raise TimeoutError(f"no emulator answered on {endpoint} within {wait_s} s") from None

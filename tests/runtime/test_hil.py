@@ -1,0 +1,186 @@
+"""Hardware-in-the-loop runtime tests against a real emulator subprocess over zenoh loopback."""
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
+from runtime.config import RuntimeConfig
+from runtime.control import ControlLoop
+from runtime.sim_link import start_emulator
+from runtime.state_machine import Mode
+
+
+def wait_for(pred, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.005)
+
+
+class Hil:
+    def __init__(self, prefix: str):
+        self.link = start_emulator("flat", 0, 2.0, prefix)
+        self.bus, self.imu = ZenohJointBus(self.link.session, self.link.keys), ZenohImu(self.link.session, self.link.keys)
+        self.gt = ZenohGroundTruthPose(self.link.session, self.link.keys)
+        for p in (self.bus, self.imu, self.gt):
+            p.start()
+        self.events: list[tuple[str, dict]] = []
+        self.loop = ControlLoop(RuntimeConfig(), self.bus, self.imu, pose=self.gt,
+                                on_event=lambda k, d: self.events.append((k, d)))
+        wait_for(lambda: self.bus.latest() is not None and self.imu.latest() is not None, 10, "first sensor data")
+        self.loop.start()
+
+    def stand(self) -> None:
+        self.loop.request("stand")
+        wait_for(lambda: self.loop.state.mode == Mode.STAND.value, 10, "STAND")
+        self.link.control("release_harness")
+
+    def close(self) -> None:
+        self.loop.stop()
+        for p in (self.bus, self.imu, self.gt):
+            p.stop()
+        self.link.close()
+
+
+@pytest.fixture(scope="module")
+def hil():
+    h = Hil("hil")
+    yield h
+    h.close()
+
+
+def test_boot_standup_and_stand_ten_seconds(hil):
+    assert hil.loop.state.mode == Mode.PASSIVE.value
+    hil.stand()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 10.0:
+        assert hil.loop.state.mode == Mode.STAND.value, hil.loop.state.faults
+        time.sleep(0.1)
+    status = hil.link.control("status")
+    assert status["fallen"] is False and status["harness"] is False
+    z = hil.gt.latest()[1][2]
+    assert 0.8 < z < 0.9
+    s = hil.loop.stats.summary()
+    assert s["ticks"] > 600 and s["lateness_ms"]["p50"] < 1.0
+
+
+def test_walk_is_refused_without_a_trained_policy(hil):
+    hil.loop.request("walk")
+    wait_for(lambda: any(k == "request" and d["op"] == "walk" for k, d in hil.events), 2, "walk answer")
+    answer = [d for k, d in hil.events if k == "request" and d["op"] == "walk"][-1]
+    assert answer["accepted"] is False and "no trained policy" in answer["reason"]
+    assert hil.loop.state.mode == Mode.STAND.value
+
+
+def test_estop_damps_within_one_tick(hil):
+    assert hil.loop.state.mode == Mode.STAND.value
+    ticks = hil.loop.state.ticks
+    hil.loop.estop()
+    wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 1, "DAMP")
+    assert hil.loop.state.ticks - ticks <= 1
+    assert float(np.max(hil.loop._last_cmd.kp)) == 0.0
+    assert "e-stop" in hil.loop.state.faults
+
+
+def test_killed_emulator_is_detected_as_stale_joints_and_damps():
+    h = Hil("hilkill")
+    try:
+        h.stand()
+        time.sleep(0.5)
+        max_age = RuntimeConfig().watchdogs.joint_state.max_age_ms / 1e3
+        h.link.child.kill()
+        t_kill = time.monotonic()
+        wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the emulator died")
+        detected = time.monotonic() - t_kill
+        assert detected < max_age + 0.02 + 0.03  # max age + one tick + the last in-flight state
+        assert any("stale input: joint_state" in f for f in h.loop.state.faults)
+    finally:
+        h.close()
+
+
+def test_guidewalk_run_sim_writes_the_run_folder(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "6",
+                           "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "no trained policy installed" in proc.stdout
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("ticks", "overruns", "lateness_ms", "inference_ms", "sensor_to_command_ms", "final_state", "fell",
+                "goal_reached", "time_to_goal_s", "path_length_m", "min_obstacle_distance_m"):
+        assert key in s
+    assert s["final_state"] == "DAMP" and s["fell"] is False and s["ticks"] > 200
+    assert (out / "trajectory.png").stat().st_size > 1000 and (out / "jitter.png").exists()
+    from mcap.reader import make_reader
+
+    with open(out / "flight.mcap", "rb") as f:
+        topics = [ch.topic for _, ch, _ in make_reader(f).iter_messages()]
+    assert topics.count("tick") == s["ticks"]
+    assert topics.count("event") >= 3
+
+
+def test_bad_config_is_rejected(tmp_path):
+    bad = tmp_path / "cfg.json"
+    bad.write_text(json.dumps({"rate_hz": 50, "safety": {"max_tilt": 0.5}}))
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--config", str(bad)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "unknown keys ['max_tilt']" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--goal", "1,nan,0"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "finite" in proc.stderr
+
+
+def _runtime_output(run: subprocess.Popen, out) -> str:
+    if run.poll() is None:
+        run.terminate()
+    stdout, stderr = run.communicate(timeout=30)
+    events = (out / "events.json").read_text() if (out / "events.json").exists() else ""
+    return f"\nruntime stdout: {stdout[-1500:]}\nstderr: {stderr[-1500:]}\nevents: {events[-3000:]}"
+
+
+def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path):
+    from drivers.zenoh_link import free_port, loopback_endpoint
+
+    endpoint = loopback_endpoint(free_port())
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "40",
+                            "--out", str(out), "--no-status", "--teleop-endpoint", endpoint, "--prefix", "tele"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    teleop = [sys.executable, "-m", "runtime.teleop_cli", "--endpoint", endpoint, "--prefix", "tele", "--timeout", "20"]
+    try:
+        deadline = time.monotonic() + 60
+        port = int(endpoint.rsplit(":", 1)[1])
+        while True:  # the runtime claims its teleop endpoint first thing; wait for it to listen
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline and run.poll() is None, "the runtime never listened for teleop"
+                time.sleep(0.2)
+        while True:
+            st = subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=60)
+            if st.returncode == 0 and json.loads(st.stdout)["state"] == "STAND":
+                break
+            assert time.monotonic() < deadline and run.poll() is None, st.stdout + st.stderr + _runtime_output(run, out)
+            time.sleep(1.0)
+        bad = subprocess.run([*teleop, "goal", "1e9", "0", "0"], capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 1 and "out_of_bounds" in bad.stderr
+        refused = subprocess.run([*teleop, "goal", "2", "0", "0"], capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 1 and "no trained policy" in refused.stderr
+        st = json.loads(subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=60).stdout)
+        assert st["state"] == "STAND"  # no state change from rejected requests
+        stop = subprocess.run([*teleop, "estop"], capture_output=True, text=True, timeout=60)
+        assert stop.returncode == 0
+        run.wait(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.terminate()  # the runtime damps, writes its run folder and stops its emulator
+            run.wait(timeout=30)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["final_state"] == "DAMP" and "e-stop" in s["faults"]

@@ -1,0 +1,35 @@
+"""``guidewalk-train``: teacher training (and, as they land, distillation, fine-tuning, evaluation, export)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from training.teacher import PRESETS
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="guidewalk-train", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("teacher", help="train the privileged locomotion teacher (PPO [+ AMP])")
+    t.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    t.add_argument("--out", type=Path, default=None, help="run folder (default runs/teacher_<preset>)")
+    t.add_argument("--iterations", type=int, default=None, help="train until this learning iteration")
+    t.add_argument("--resume", action="store_true", help="continue from <out>/latest.pt")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--nthread", type=int, default=2, help="physics threads")
+    t.add_argument("--torch-threads", type=int, default=1)
+    t.add_argument("--no-amp", action="store_true", help="plain PPO with the gait priors only")
+    args = p.parse_args(argv)
+    if args.cmd == "teacher":
+        from training.teacher import train_teacher
+
+        out = args.out or Path(f"runs/teacher_{args.preset}")
+        path = train_teacher(args.preset, out, args.iterations, args.resume, args.seed, args.nthread,
+                             args.torch_threads, amp=not args.no_amp)
+        print(f"checkpoint: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

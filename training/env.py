@@ -1,0 +1,480 @@
+"""The batched Kuavo locomotion environment: an rsl_rl ``VecEnv`` over the physics backend.
+
+Per policy step (50 Hz): actions -> joint targets (target = default + scale * action; arms held
+at nominal until ``arms_active``), actuator latency of 0-4 physics steps per env, ``decimation``
+physics steps of 5 ms, then observations and named reward terms in numpy (zero-copy torch).
+
+Observation groups (TensorDict):
+- ``policy``: the locomotion teacher's terms (paper, appendix "Observation Terms for Locomotion
+  Teacher"): velocity command, gait clock, height scan (exact scene heights), base angular velocity,
+  projected gravity, joint positions/velocities, last action, and the privileged terms (base linear
+  velocity, joint torques and accelerations, feet velocities, contact forces, heights and air time,
+  mass, friction, CoM, action delay, push force/torque). The teacher is privileged, so its actor and
+  critic see the same group.
+- ``amp``: AMP features of the current state (``training.amp.amp_features``).
+
+Every term has a sagittal mirror (a permutation and signs), which ``mirror_observations`` /
+``mirror_actions`` apply for rsl_rl's ``Symmetry`` extension.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from drivers.robot import ROBOT
+from perception.height_scan import HeightScanGrid
+from sim_hw.mjcf import build_mjcf, home_qpos
+from training.physics_backend import RolloutBackend
+from training.reference_gait import ReferenceGait
+from training.rewards import REWARD_TERMS, RewardConfig
+from training.terrain import TerrainConfig, TerrainGrid
+
+NUM_ACTIONS = 26
+LEGS = slice(0, 12)
+ARMS = slice(12, 26)
+
+
+@dataclass
+class CommandConfig:
+    vx: tuple[float, float] = (0.0, 1.0)
+    wz: tuple[float, float] = (-1.0, 1.0)
+    initial_vx_max: float = 0.5  # command curriculum: grows to vx[1] as tracking improves
+    initial_wz_max: float = 0.5
+    standing_fraction: float = 0.1
+    resample_s: tuple[float, float] = (4.0, 8.0)
+
+
+@dataclass
+class DomainRandConfig:
+    variants: int = 16  # model variants (masses, CoM, friction, gains); env -> variant reassigned on reset
+    torso_mass: tuple[float, float] = (-2.0, 5.0)  # kg added
+    com_shift: float = 0.04  # m, torso CoM box half-width
+    friction: tuple[float, float] = (0.4, 1.5)
+    kp_scale: tuple[float, float] = (0.85, 1.15)
+    kd_scale: tuple[float, float] = (0.85, 1.15)
+    strength: tuple[float, float] = (0.9, 1.1)
+    latency_steps: tuple[int, int] = (0, 4)  # physics steps of actuator latency (5 ms each)
+    push_interval_s: float = 6.0
+    push_velocity: float = 0.4  # m/s, max base velocity change of a push
+
+
+@dataclass
+class EnvConfig:
+    num_envs: int = 1024
+    nthread: int = 2
+    dt: float = 0.005
+    decimation: int = 4
+    episode_s: float = 20.0
+    action_scale: float = 0.25
+    action_clip: float = 10.0
+    arms_active: bool = False
+    gait_period: float = 0.8
+    seed: int = 0
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    commands: CommandConfig = field(default_factory=CommandConfig)
+    dr: DomainRandConfig = field(default_factory=DomainRandConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    amp: bool = True
+    max_init_level: int = 0
+
+    @property
+    def policy_dt(self) -> float:
+        return self.dt * self.decimation
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """(N, 4) wxyz -> (N, 3, 3) world-from-body."""
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+@dataclass
+class ObsTerm:
+    name: str
+    dim: int
+    perm: np.ndarray  # mirror permutation within the term
+    sign: np.ndarray  # mirror signs
+
+
+def _vec3(name: str, flip: str) -> ObsTerm:
+    """A 3-vector mirrored about the x-z plane: 'y' flips y (positions, forces); 'xz' flips x and z (axial)."""
+    sign = {"y": np.array([1.0, -1.0, 1.0]), "xz": np.array([-1.0, 1.0, -1.0])}[flip]
+    return ObsTerm(name, 3, np.arange(3), sign)
+
+
+def _joints(name: str, n: int = NUM_ACTIONS) -> ObsTerm:
+    return ObsTerm(name, n, ROBOT.mirror_perm[:n].copy(), ROBOT.mirror_sign[:n].copy())
+
+
+def _feet(name: str, per_foot: int = 1, flip_y: bool = False) -> ObsTerm:
+    perm = np.concatenate([np.arange(per_foot) + per_foot, np.arange(per_foot)])
+    sign = np.ones(2 * per_foot)
+    if flip_y and per_foot == 3:
+        sign[[1, 4]] = -1.0
+    return ObsTerm(name, 2 * per_foot, perm, sign)
+
+
+def _scan_term(grid: HeightScanGrid) -> ObsTerm:
+    pts = grid.local_points()  # (187, 2) base-frame xy in the contract's flatten order
+    mirrored = pts * np.array([1.0, -1.0])
+    perm = np.array([int(np.argmin(np.abs(pts - m).sum(1))) for m in mirrored])
+    return ObsTerm("height_scan", len(pts), perm, np.ones(len(pts)))
+
+
+class KuavoLocoEnv(VecEnv):
+    """Locomotion-teacher environment: velocity commands on the terrain curriculum."""
+
+    def __init__(self, cfg: EnvConfig, device: str = "cpu"):
+        self.cfg = cfg
+        self.device = device
+        self.num_envs = n = cfg.num_envs
+        self.num_actions = NUM_ACTIONS
+        self.max_episode_length = int(round(cfg.episode_s / cfg.policy_dt))
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.terrain = TerrainGrid.build(cfg.terrain)
+        self.scan_grid = HeightScanGrid()
+        self.ref = ReferenceGait(period=cfg.gait_period)
+        self._build_models()
+        r = ROBOT
+        self.default_q = r.default_q[:NUM_ACTIONS]
+        self.lower, self.upper = r.lower[:NUM_ACTIONS], r.upper[:NUM_ACTIONS]
+        self.effort = r.effort_limit[:NUM_ACTIONS]
+        self.terms = self._obs_terms()
+        self.obs_dim = sum(t.dim for t in self.terms)
+        # per-env state
+        self.state = np.zeros((n, self.backend.nstate))
+        self.actions = np.zeros((n, NUM_ACTIONS))
+        self.last_actions = np.zeros((n, NUM_ACTIONS))
+        self.last_last_actions = np.zeros((n, NUM_ACTIONS))
+        self.targets = np.tile(r.default_q, (n, 1))
+        self.prev_qd = np.zeros((n, r.num_joints))
+        self.commands = np.zeros((n, 2))
+        self.cmd_timer = np.zeros(n)
+        self.phase = np.zeros(n)
+        self.air_time = np.zeros((n, 2))
+        self.last_contact = np.ones((n, 2), dtype=bool)
+        self.latency = np.zeros(n, dtype=np.int64)
+        self.push_timer = np.zeros(n)
+        self.push = np.zeros((n, 6))
+        self.level = np.zeros(n, dtype=np.int64)
+        self.tile_type = np.zeros(n, dtype=np.int64)
+        self.spawn_xy = np.zeros((n, 2))
+        self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
+        self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
+        self._reset_envs(np.arange(n), initial=True)
+        self._compute_state_views(self.state[:, None, :], self._initial_sensors())
+        self.obs = self._observations()
+
+    # --- construction -----------------------------------------------------------------------
+    def _build_models(self) -> None:
+        cfg, dr = self.cfg, self.cfg.dr
+        xml = build_mjcf(ROBOT, self.terrain.scene, "position", cfg.dt)
+        base = mujoco.MjModel.from_xml_string(xml)
+        base.opt.iterations, base.opt.ls_iterations = 10, 10
+        self.base_model = base
+        torso = base.body("base_link").id
+        floor_geoms = [i for i in range(base.ngeom) if base.geom_bodyid[i] == 0]
+        self.variant_params = np.zeros((dr.variants, 8))  # mass, friction, com xyz, kp, kd, strength
+        variants = []
+        for k in range(dr.variants):
+            m = mujoco.MjModel.from_xml_string(xml) if k else base
+            m.opt.iterations, m.opt.ls_iterations = 10, 10
+            nominal = k == 0
+            dm = 0.0 if nominal else self.rng.uniform(*dr.torso_mass)
+            mu = 1.0 if nominal else self.rng.uniform(*dr.friction)
+            com = np.zeros(3) if nominal else self.rng.uniform(-dr.com_shift, dr.com_shift, 3)
+            kp_s = 1.0 if nominal else self.rng.uniform(*dr.kp_scale)
+            kd_s = 1.0 if nominal else self.rng.uniform(*dr.kd_scale)
+            st = 1.0 if nominal else self.rng.uniform(*dr.strength)
+            m.body_mass[torso] += dm
+            m.body_ipos[torso] += com
+            m.geom_friction[floor_geoms, 0] = mu
+            m.geom_friction[[base.geom("l_foot").id, base.geom("r_foot").id], 0] = mu
+            m.actuator_gainprm[:, 0] *= kp_s * st
+            m.actuator_biasprm[:, 1] *= kp_s * st
+            m.actuator_biasprm[:, 2] *= kd_s * st
+            m.actuator_forcerange *= st
+            variants.append(m)
+            self.variant_params[k] = (dm, mu, *com, kp_s, kd_s, st)
+        self.total_mass_nominal = float(base.body_subtreemass[0])
+        self.backend = RolloutBackend(variants, self.num_envs, cfg.decimation, cfg.nthread)
+        self.layout = self.backend.layout
+        self.kp = np.stack([v.actuator_gainprm[:, 0] for v in variants])  # (variants, 28)
+        self.kd = np.stack([-v.actuator_biasprm[:, 2] for v in variants])
+        self.force = np.stack([v.actuator_forcerange[:, 1] for v in variants])
+        s = {n: base.sensor(n) for n in ("l_foot_force", "r_foot_force", "l_foot_pos", "r_foot_pos",
+                                          "l_foot_vel", "r_foot_vel")}
+        self._sens = {n: (v.adr[0], v.adr[0] + v.dim[0]) for n, v in s.items()}
+
+    def _obs_terms(self) -> list[ObsTerm]:
+        return [
+            ObsTerm("command", 2, np.arange(2), np.array([1.0, -1.0])),
+            ObsTerm("clock", 2, np.arange(2), np.array([-1.0, -1.0])),  # mirror = half a cycle later
+            _scan_term(self.scan_grid),
+            _vec3("base_ang_vel", "xz"),
+            _vec3("projected_gravity", "y"),
+            _joints("joint_pos"),
+            _joints("joint_vel"),
+            _joints("last_action"),
+            _vec3("base_lin_vel", "y"),
+            _joints("joint_torque"),
+            _joints("joint_acc"),
+            _feet("feet_vel", 3, flip_y=True),
+            _feet("feet_force"),
+            _feet("feet_height"),
+            _feet("feet_air_time"),
+            # torso mass delta, friction, CoM xyz, kp, kd, strength scale: only the CoM's y flips
+            ObsTerm("dynamics", 8, np.arange(8), np.array([1, 1, 1, -1, 1, 1, 1, 1], dtype=float)),
+            ObsTerm("action_delay", 1, np.arange(1), np.ones(1)),
+            _vec3("push_force", "y"),
+            _vec3("push_torque", "xz"),
+        ]
+
+    # --- resets -----------------------------------------------------------------------------
+    def _initial_sensors(self) -> np.ndarray:
+        return np.zeros((self.num_envs, 1, self.backend.nsensor))
+
+    def _reset_envs(self, ids: np.ndarray, initial: bool = False) -> None:
+        if len(ids) == 0:
+            return
+        cfg, rng, n = self.cfg, self.rng, len(ids)
+        if initial:
+            self.level[ids] = rng.integers(0, cfg.max_init_level + 1, n)
+            self.tile_type[ids] = rng.integers(0, len(cfg.terrain.types), n)
+        xy = self.terrain.origins[self.level[ids], self.tile_type[ids]] + rng.uniform(-0.3, 0.3, (n, 2))
+        yaw = rng.uniform(-0.3, 0.3, n)
+        ground = self.terrain.scene.height_at(xy[:, 0], xy[:, 1])
+        for j, i in enumerate(ids):
+            qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01)
+            self.state[i] = 0.0
+            self.state[i, self.layout.qpos] = qpos
+        self.spawn_xy[ids] = xy
+        variants = rng.integers(0, cfg.dr.variants, n)
+        self.backend.set_variants(ids, variants)
+        self.latency[ids] = rng.integers(cfg.dr.latency_steps[0], cfg.dr.latency_steps[1] + 1, n)
+        self.actions[ids] = self.last_actions[ids] = self.last_last_actions[ids] = 0.0
+        self.targets[ids] = ROBOT.default_q
+        self.prev_qd[ids] = 0.0
+        self.air_time[ids] = 0.0
+        self.last_contact[ids] = True
+        self.phase[ids] = 0.0
+        self.push[ids] = 0.0
+        self.push_timer[ids] = rng.uniform(0.5, 1.0, n) * cfg.dr.push_interval_s
+        self.episode_length_buf[torch.as_tensor(ids)] = 0
+        self._resample_commands(ids)
+
+    def _resample_commands(self, ids: np.ndarray) -> None:
+        cfg, rng, n = self.cfg.commands, self.rng, len(ids)
+        vx = rng.uniform(cfg.vx[0], self.vx_max, n)
+        wz = rng.uniform(-self.wz_max, self.wz_max, n)
+        stand = rng.random(n) < cfg.standing_fraction
+        vx[stand] = 0.0
+        wz[stand] = 0.0
+        self.commands[ids] = np.stack([vx, wz], 1)
+        self.cmd_timer[ids] = rng.uniform(*cfg.resample_s, n)
+
+    # --- stepping ---------------------------------------------------------------------------
+    def get_observations(self) -> TensorDict:
+        return self.obs
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        cfg = self.cfg
+        a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
+        if not cfg.arms_active:
+            a[:, ARMS] = 0.0
+        self.last_last_actions[:] = self.last_actions
+        self.last_actions[:] = self.actions
+        self.actions[:] = a
+        new_targets = self.targets.copy()
+        new_targets[:, :NUM_ACTIONS] = np.clip(self.default_q + cfg.action_scale * a, self.lower, self.upper)
+        control = np.repeat(new_targets[:, None, :], cfg.decimation, axis=1)
+        late = np.arange(cfg.decimation)[None, :] < self.latency[:, None]  # old targets during the latency
+        control[late] = np.repeat(self.targets[:, None, :], cfg.decimation, axis=1)[late]
+        self.targets = new_targets
+        self._apply_pushes()
+        states, sensors = self.backend.step(self.state, control)
+        self.state[:] = states[:, -1]
+        self._compute_state_views(states, sensors)
+        self.phase = (self.phase + cfg.policy_dt / cfg.gait_period) % 1.0
+        moving = np.abs(self.commands).max(1) > 0.05
+        self.phase[~moving] = 0.0
+        self.episode_length_buf += 1
+        rewards, terminated = self._rewards()
+        time_out = self.episode_length_buf.numpy() >= self.max_episode_length
+        dones = terminated | time_out
+        self.cmd_timer -= cfg.policy_dt
+        self._resample_commands(np.nonzero(self.cmd_timer <= 0)[0])
+        done_ids = np.nonzero(dones)[0]
+        extras = {"time_outs": torch.from_numpy(time_out & ~terminated), "log": self._episode_log(done_ids)}
+        self._update_curriculum(done_ids)
+        self._reset_envs(done_ids)
+        if len(done_ids):
+            self._refresh_views(done_ids)
+        self.obs = self._observations()
+        return self.obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
+
+    def _apply_pushes(self) -> None:
+        self.push_timer -= self.cfg.policy_dt
+        self.push[:] = 0.0
+        ids = np.nonzero(self.push_timer <= 0)[0]
+        if len(ids):
+            dv = self.rng.uniform(-1, 1, (len(ids), 2)) * self.cfg.dr.push_velocity
+            self.state[ids, self.layout.qvel.start:self.layout.qvel.start + 2] += dv
+            self.push[ids, :2] = dv * self.total_mass_nominal / self.cfg.policy_dt  # equivalent mean force
+            self.push_timer[ids] = self.cfg.dr.push_interval_s * self.rng.uniform(0.5, 1.5, len(ids))
+
+    def _compute_state_views(self, states: np.ndarray, sensors: np.ndarray) -> None:
+        """Derived quantities shared by observations and rewards, from the last substep."""
+        last = states[:, -1]
+        qpos, qvel = last[:, self.layout.qpos], last[:, self.layout.qvel]
+        self.base_pos, self.base_quat = qpos[:, :3], qpos[:, 3:7]
+        self.rot = _quat_to_mat(self.base_quat)
+        self.base_lin_vel = np.einsum("nji,nj->ni", self.rot, qvel[:, :3])  # body frame
+        self.base_ang_vel = qvel[:, 3:6]  # free joint angular velocity is in the body frame
+        self.gravity = -self.rot[:, 2, :]  # world -z in body frame
+        self.yaw = np.arctan2(self.rot[:, 1, 0], self.rot[:, 0, 0])
+        self.q, self.qd = qpos[:, 7:], qvel[:, 6:]
+        self.qdd = (self.qd - self.prev_qd) / self.cfg.policy_dt
+        self.prev_qd = self.qd.copy()
+        v = self.backend.variant_of_env
+        err = self.targets - self.q
+        self.tau = np.clip(self.kp[v] * err - self.kd[v] * self.qd, -self.force[v], self.force[v])
+        sn = self._sens
+        force = np.stack([sensors[:, :, slice(*sn["l_foot_force"])].max(1)[:, 0],
+                          sensors[:, :, slice(*sn["r_foot_force"])].max(1)[:, 0]], 1)
+        self.feet_force = force
+        self.contact = force > 5.0
+        self.feet_pos = np.stack([sensors[:, -1, slice(*sn["l_foot_pos"])], sensors[:, -1, slice(*sn["r_foot_pos"])]], 1)
+        self.feet_vel = np.stack([sensors[:, -1, slice(*sn["l_foot_vel"])], sensors[:, -1, slice(*sn["r_foot_vel"])]], 1)
+        ground = self.terrain.scene.height_at(self.feet_pos[..., 0], self.feet_pos[..., 1])
+        self.feet_height = self.feet_pos[..., 2] - ground
+        self.ground_under_base = self.terrain.scene.height_at(self.base_pos[:, 0], self.base_pos[:, 1])
+        first_contact = self.contact & ~self.last_contact
+        self.first_contact_air_time = np.where(first_contact, self.air_time, 0.0)
+        self.air_time = np.where(self.contact, 0.0, self.air_time + self.cfg.policy_dt)
+        self.last_contact = self.contact.copy()
+
+    def _refresh_views(self, ids: np.ndarray) -> None:
+        """After resets, recompute the views of the reset envs from their new state."""
+        qpos, qvel = self.state[:, self.layout.qpos], self.state[:, self.layout.qvel]
+        self.base_pos[ids], self.base_quat[ids] = qpos[ids, :3], qpos[ids, 3:7]
+        self.rot[ids] = _quat_to_mat(self.base_quat[ids])
+        self.base_lin_vel[ids] = 0.0
+        self.base_ang_vel[ids] = 0.0
+        self.gravity[ids] = -self.rot[ids, 2, :]
+        self.yaw[ids] = np.arctan2(self.rot[ids, 1, 0], self.rot[ids, 0, 0])
+        self.q[ids], self.qd[ids], self.qdd[ids], self.tau[ids] = qpos[ids, 7:], 0.0, 0.0, 0.0
+        self.prev_qd[ids] = 0.0
+        self.feet_vel[ids] = 0.0
+        self.feet_height[ids] = 0.0
+        self.ground_under_base[ids] = self.terrain.scene.height_at(self.base_pos[ids, 0], self.base_pos[ids, 1])
+
+    def _observations(self) -> TensorDict:
+        n = self.num_envs
+        clock = np.stack([np.sin(2 * np.pi * self.phase), np.cos(2 * np.pi * self.phase)], 1)
+        heights = self.scan_grid.sample(self.terrain.scene.height_at, self.base_pos, self.yaw)
+        scan = self.scan_grid.encode(self.base_pos[:, 2], heights)
+        v = self.backend.variant_of_env
+        dyn = self.variant_params[v].copy()
+        parts = [
+            self.commands, clock, scan, self.base_ang_vel * 0.25, self.gravity,
+            self.q[:, :NUM_ACTIONS] - self.default_q, self.qd[:, :NUM_ACTIONS] * 0.05, self.last_actions,
+            self.base_lin_vel * 2.0, self.tau[:, :NUM_ACTIONS] * 0.02, self.qdd[:, :NUM_ACTIONS] * 0.001,
+            self.feet_vel.reshape(n, 6), np.clip(self.feet_force / 300.0, 0, 3), np.clip(self.feet_height, -0.5, 1) * 5,
+            np.clip(self.air_time, 0, 2), dyn, self.latency[:, None] * 0.25, self.push[:, :3] / 1000.0,
+            self.push[:, 3:] / 100.0,
+        ]
+        obs = np.clip(np.concatenate(parts, 1), -50.0, 50.0).astype(np.float32)
+        groups = {"policy": torch.from_numpy(obs)}
+        if self.cfg.amp:
+            from training.amp import amp_features
+            groups["amp"] = torch.from_numpy(amp_features(
+                self.q[:, :NUM_ACTIONS], self.qd[:, :NUM_ACTIONS], self.base_lin_vel, self.base_ang_vel,
+                (self.base_pos[:, 2] - self.ground_under_base)[:, None]).astype(np.float32))
+        return TensorDict(groups, batch_size=[n])
+
+    def _rewards(self) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.cfg
+        height = self.base_pos[:, 2] - self.ground_under_base
+        terminated = (height < 0.5) | (self.gravity[:, 2] > -0.5)
+        total = np.zeros(self.num_envs)
+        for name, weight in cfg.rewards.weights.items():
+            if weight == 0.0:
+                continue
+            value = REWARD_TERMS[name](self, terminated)
+            scaled = weight * value * (1.0 if name in cfg.rewards.unscaled else cfg.policy_dt)
+            total += scaled
+            self.episode_sums[name] += scaled
+        return total, terminated
+
+    def _episode_log(self, done_ids: np.ndarray) -> dict[str, float]:
+        log = {}
+        if len(done_ids):
+            for k, s in self.episode_sums.items():
+                log[f"Episode_Reward/{k}"] = float(s[done_ids].mean() / self.cfg.episode_s)
+                s[done_ids] = 0.0
+            log["Curriculum/vx_max"] = self.vx_max
+            log["Curriculum/wz_max"] = self.wz_max
+            log["Curriculum/mean_level"] = float(self.level.mean())
+        moving = self.commands[:, 0] > 0.1
+        if moving.any():
+            log["Metrics/vx_error"] = float(np.abs(self.base_lin_vel[moving, 0] - self.commands[moving, 0]).mean())
+            log["Metrics/vx_mean"] = float(self.base_lin_vel[moving, 0].mean())
+        return log
+
+    def _update_curriculum(self, done_ids: np.ndarray) -> None:
+        if len(done_ids) == 0:
+            return
+        cfg = self.cfg
+        walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
+        up = walked > cfg.terrain.tile_length * 0.5
+        down = walked < 0.25 * self.commands[done_ids, 0] * cfg.episode_s
+        lvl = self.level[done_ids] + up.astype(int) - (down & ~up).astype(int)
+        self.level[done_ids] = np.clip(lvl, 0, cfg.terrain.levels - 1)
+        w = cfg.rewards.weights
+        track = self.episode_sums["tracking_lin_vel"][done_ids].mean() / cfg.episode_s
+        if w.get("tracking_lin_vel", 0) > 0 and track > 0.8 * w["tracking_lin_vel"]:
+            self.vx_max = min(cfg.commands.vx[1], self.vx_max + 0.05)
+            self.wz_max = min(cfg.commands.wz[1], self.wz_max + 0.05)
+
+    # --- symmetry (rsl_rl Symmetry extension) -----------------------------------------------
+    def mirror_obs_array(self, obs: torch.Tensor) -> torch.Tensor:
+        perm, sign = self._mirror_tables()
+        return obs[..., perm] * sign
+
+    def _mirror_tables(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if not hasattr(self, "_mirror"):
+            perms, signs, offset = [], [], 0
+            for t in self.terms:
+                perms.append(t.perm + offset)
+                signs.append(t.sign)
+                offset += t.dim
+            self._mirror = (torch.as_tensor(np.concatenate(perms)), torch.as_tensor(np.concatenate(signs), dtype=torch.float32))
+        return self._mirror
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+def mirror_augmentation(env: KuavoLocoEnv, obs: TensorDict | None, actions: torch.Tensor | None):
+    """rsl_rl Symmetry data_augmentation_func: original samples followed by their sagittal mirrors."""
+    out_obs = out_act = None
+    if obs is not None:
+        mirrored = obs.clone()
+        mirrored["policy"] = env.mirror_obs_array(obs["policy"])
+        out_obs = torch.cat([obs, mirrored], dim=0)
+    if actions is not None:
+        perm = torch.as_tensor(ROBOT.mirror_perm[:NUM_ACTIONS])
+        sign = torch.as_tensor(ROBOT.mirror_sign[:NUM_ACTIONS], dtype=actions.dtype)
+        out_act = torch.cat([actions, actions[..., perm] * sign], dim=0)
+    return out_obs, out_act

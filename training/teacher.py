@@ -1,0 +1,111 @@
+"""Locomotion-teacher training: presets, the rsl_rl runner around ``KuavoLocoEnv``, atomic checkpoints.
+
+Presets: ``smoke`` (seconds, for tests), ``cpu`` (sized for 2 cores), ``paper`` (the paper's PPO
+table: 2048 envs, 24 steps per env, 4 minibatches, 5 epochs, [512, 256, 128], lr 1e-3,
+entropy 0.005, desired KL 0.01). Training runs in chunks; after each chunk the checkpoint is
+written to a temporary file and renamed, so an interrupted run never leaves a torn file, and
+``--resume`` continues from ``latest.pt`` with the learning iteration restored.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+from rsl_rl.runners import OnPolicyRunner
+from tqdm import tqdm
+
+from training.env import EnvConfig, KuavoLocoEnv
+from training.terrain import TerrainConfig
+
+PRESETS: dict[str, dict] = {
+    "smoke": {
+        "env": dict(num_envs=16, episode_s=2.0, terrain=TerrainConfig(levels=2), amp=True),
+        "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
+    },
+    "cpu": {
+        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True),
+        "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
+    },
+    "paper": {
+        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10), amp=True),
+        "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
+    },
+}
+
+
+def env_config(preset: str, seed: int = 0, nthread: int = 2) -> EnvConfig:
+    p = PRESETS[preset]
+    cfg = EnvConfig(seed=seed, nthread=nthread, **p["env"])
+    cfg.dr = replace(cfg.dr, variants=p["dr_variants"])
+    return cfg
+
+
+def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> dict:
+    p = PRESETS[preset]
+    dist = {"class_name": "GaussianDistribution", "init_std": 0.8, "std_type": "log"}
+    algorithm = {
+        "class_name": "training.amp:AMPPPO" if amp else "PPO", "num_learning_epochs": p["epochs"], "num_mini_batches": p["minibatches"],
+        "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005,
+        "learning_rate": 1e-3, "max_grad_norm": 1.0, "schedule": "adaptive", "desired_kl": 0.01,
+        "symmetry_cfg": {"data_augmentation_func": "training.env:mirror_augmentation",
+                         "use_data_augmentation": False, "use_mirror_loss": True, "mirror_loss_coeff": 0.5},
+    }
+    if amp:
+        from training.amp import default_amp_cfg
+
+        algorithm["amp_cfg"] = default_amp_cfg(amp_data)
+    return {
+        "num_steps_per_env": p["steps"], "save_interval": 10 ** 9, "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+        "algorithm": algorithm,
+        "actor": {"class_name": "MLPModel", "hidden_dims": p["hidden"], "activation": "elu", "obs_normalization": True,
+                  "distribution_cfg": dist},
+        "critic": {"class_name": "MLPModel", "hidden_dims": p["hidden"], "activation": "elu", "obs_normalization": True},
+        "logger": "tensorboard", "check_for_nan": True,
+    }
+
+
+def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    runner.save(str(tmp), infos)
+    os.replace(tmp, path)
+
+
+def train_teacher(preset: str, out: Path, iterations: int | None = None, resume: bool = False, seed: int = 0,
+                  nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True) -> Path:
+    """Train (or continue) the locomotion teacher; returns the checkpoint path."""
+    torch.set_num_threads(torch_threads)
+    out.mkdir(parents=True, exist_ok=True)
+    ecfg = env_config(preset, seed, nthread)
+    ecfg.amp = amp
+    env = KuavoLocoEnv(ecfg)
+    cfg = train_config(preset, amp)
+    runner = OnPolicyRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb"), device="cpu")
+    ckpt = out / "latest.pt"
+    if resume and ckpt.exists():
+        infos = runner.load(str(ckpt)) or {}
+        runner.current_learning_iteration += 1
+        env.vx_max, env.wz_max = infos.get("vx_max", env.vx_max), infos.get("wz_max", env.wz_max)
+        if len(infos.get("levels", [])) == env.num_envs:
+            env.level[:] = infos["levels"]
+    total = iterations if iterations is not None else PRESETS[preset]["iterations"]
+    start = runner.current_learning_iteration
+    (out / "config.json").write_text(json.dumps({"preset": preset, "seed": seed, "env": asdict(env.cfg),
+                                                 "train": {k: v for k, v in cfg.items()}}, indent=1, default=str))
+    bar = tqdm(total=total, initial=min(start, total), desc=f"teacher[{preset}]", unit="it")
+    t0 = time.time()
+    while runner.current_learning_iteration < total:
+        n = min(chunk, total - runner.current_learning_iteration)
+        runner.learn(n, init_at_random_ep_len=runner.current_learning_iteration == 0)
+        runner.current_learning_iteration += 1
+        bar.update(n)
+        bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f}")
+        atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
+                                   "levels": env.level.tolist(), "wall_s": time.time() - t0})
+    bar.close()
+    env.close()
+    return ckpt
