@@ -18,13 +18,14 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 sim: setup
-	$(PY) -m sim_hw.demo --scene course --seconds 10 --out runs/demo
+	$(VENV)/bin/guidewalk-run --sim --scene course --goal 5.5,0,0 --duration 30 --out runs/sim
 
 test: setup
 	$(PY) -m pytest
 
 bench: setup
 	$(PY) bench/sim_hw.py
+	$(PY) bench/runtime_jitter.py --seconds 60
 
 clean:
 	rm -rf $(VENV) runs

@@ -20,6 +20,13 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--nthread", type=int, default=2, help="physics threads")
     t.add_argument("--torch-threads", type=int, default=1)
     t.add_argument("--no-amp", action="store_true", help="plain PPO with the gait priors only")
+    e = sub.add_parser("eval-teacher", help="velocity tracking and fall rate per terrain")
+    e.add_argument("--checkpoint", type=Path, required=True)
+    e.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    e.add_argument("--episodes", type=int, default=100, help="episodes per terrain")
+    e.add_argument("--level", type=int, default=2, help="terrain difficulty level")
+    e.add_argument("--seed", type=int, default=123)
+    e.add_argument("--out", type=Path, default=None, help="JSON path (default next to the checkpoint)")
     args = p.parse_args(argv)
     if args.cmd == "teacher":
         from training.teacher import train_teacher
@@ -28,6 +35,12 @@ def main(argv: list[str] | None = None) -> int:
         path = train_teacher(args.preset, out, args.iterations, args.resume, args.seed, args.nthread,
                              args.torch_threads, amp=not args.no_amp)
         print(f"checkpoint: {path}")
+    elif args.cmd == "eval-teacher":
+        from training.eval_teacher import run
+
+        if not args.checkpoint.is_file():
+            p.error(f"no checkpoint at {args.checkpoint}")
+        run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out)
     return 0
 
 

@@ -184,3 +184,26 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path):
             run.wait(timeout=30)
     s = json.loads((out / "summary.json").read_text())
     assert s["final_state"] == "DAMP" and "e-stop" in s["faults"]
+
+
+def test_sd_notify_sequence_from_guidewalk_run(tmp_path):
+    """READY=1 after preflight, STATUS= while running, STOPPING=1 at the end, on a real AF_UNIX socket."""
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(60)
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "4",
+                             "--out", str(tmp_path / "run"), "--no-status"],
+                            env={**__import__("os").environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    messages = []
+    try:
+        while not any("STOPPING=1" in m for m in messages):
+            messages.append(sock.recv(4096).decode())
+    finally:
+        proc.wait(timeout=60)
+        sock.close()
+    kinds = [m.split("=", 1)[0] for m in messages]
+    assert kinds[0] == "READY" and kinds[-1] == "STOPPING"
+    assert "STATUS" in kinds and "WATCHDOG" in kinds
+    assert kinds.index("WATCHDOG") > kinds.index("READY")

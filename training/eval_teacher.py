@@ -1,0 +1,85 @@
+"""``guidewalk-train eval-teacher``: velocity tracking and fall rate of the locomotion teacher per terrain.
+
+Fixed seeds, one terrain type per batch (flat, stairs up/down, slopes up/down, beam) at a chosen
+difficulty level, >= 100 episodes each, deterministic policy (the actor's mean), no pushes.
+Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, wz in
+[-1, 1] rad/s, plus standing). Prints a table and writes JSON next to the checkpoint.
+"""
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from rsl_rl.runners import OnPolicyRunner
+from tqdm import tqdm
+
+from training.env import KuavoLocoEnv
+from training.teacher import env_config, train_config
+from training.terrain import TERRAIN_TYPES
+
+
+def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100, level: int = 2, seed: int = 123,
+                     episode_s: float = 10.0, nthread: int = 2) -> dict:
+    torch.set_num_threads(1)
+    results = {}
+    for t, kind in enumerate(tqdm(TERRAIN_TYPES, desc="eval-teacher", unit="terrain")):
+        cfg = env_config(preset, seed + t, nthread)
+        cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
+                      dr=replace(cfg.dr, push_interval_s=1e9))
+        cfg.commands = replace(cfg.commands, initial_vx_max=cfg.commands.vx[1], initial_wz_max=cfg.commands.wz[1],
+                               resample_s=(1e9, 1e9), standing_fraction=0.0, vx=(0.2, cfg.commands.vx[1]))
+        env = KuavoLocoEnv(cfg)
+        env.tile_type[:] = t
+        lvl = min(level, cfg.terrain.levels - 1)
+        env.level[:] = lvl
+        env._reset_envs(np.arange(episodes))
+        env._refresh_views(np.arange(episodes))
+        runner = OnPolicyRunner(env, copy.deepcopy(train_config(preset, amp=cfg.amp)), log_dir=None, device="cpu")
+        runner.load(str(checkpoint), load_cfg={"actor": True}, strict=False)
+        policy = runner.get_inference_policy()
+        obs = env._observations()
+        fell = np.zeros(episodes, dtype=bool)
+        done = np.zeros(episodes, dtype=bool)
+        vx_err, wz_err = [[] for _ in range(episodes)], [[] for _ in range(episodes)]
+        with torch.inference_mode():
+            for _ in range(env.max_episode_length):
+                obs, _, dones, extras = env.step(policy(obs))
+                live = ~done
+                err_v = np.abs(env.base_lin_vel[:, 0] - env.commands[:, 0])
+                err_w = np.abs(env.base_ang_vel[:, 2] - env.commands[:, 1])
+                for i in np.nonzero(live)[0]:
+                    vx_err[i].append(err_v[i])
+                    wz_err[i].append(err_w[i])
+                d = dones.numpy() & live
+                fell |= d & ~extras["time_outs"].numpy()
+                done |= d
+                if done.all():
+                    break
+        env.close()
+        results[kind] = {"episodes": episodes, "level": lvl, "fall_rate": float(fell.mean()),
+                         "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
+                         "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
+    return results
+
+
+def format_table(results: dict) -> str:
+    rows = ["| terrain | episodes | level | fall rate | vx error (m/s) | wz error (rad/s) |", "|---|---|---|---|---|---|"]
+    for kind, r in results.items():
+        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {100 * r['fall_rate']:.1f} % | "
+                    f"{r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
+    return "\n".join(rows)
+
+
+def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out: Path | None) -> dict:
+    results = evaluate_teacher(checkpoint, preset, episodes, level, seed)
+    table = format_table(results)
+    print(table)
+    out = out or checkpoint.with_name("eval_teacher.json")
+    out.write_text(json.dumps({"checkpoint": str(checkpoint), "preset": preset, "seed": seed, "results": results},
+                              indent=2))
+    out.with_suffix(".md").write_text(table + "\n")
+    return results
