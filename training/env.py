@@ -81,6 +81,12 @@ class EnvConfig:
     rewards: RewardConfig = field(default_factory=RewardConfig)
     amp: bool = True
     max_init_level: int = 0
+    # Gain curriculum: joint PD gains blend from the robot's hold gains (blend 1: it stands with zero
+    # action) to the policy gains (blend 0) as the fall rate drops, so PPO learns balance from a
+    # stable start instead of from a collapse; the blend is a privileged observation.
+    gain_blend_start: float = 1.0
+    gain_blend_step: float = 0.05
+    gain_blend_fall_rate: float = 0.15  # lower the blend when fewer episodes than this end in a fall
 
     @property
     def policy_dt(self) -> float:
@@ -171,6 +177,7 @@ class KuavoLocoEnv(VecEnv):
         self.spawn_xy = np.zeros((n, 2))
         self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
+        self._fall_history: list[bool] = []
         self._reset_envs(np.arange(n), initial=True)
         self._compute_state_views(self.state[:, None, :], self._initial_sensors())
         self.obs = self._observations()
@@ -209,12 +216,26 @@ class KuavoLocoEnv(VecEnv):
         self.total_mass_nominal = float(base.body_subtreemass[0])
         self.backend = RolloutBackend(variants, self.num_envs, cfg.decimation, cfg.nthread)
         self.layout = self.backend.layout
-        self.kp = np.stack([v.actuator_gainprm[:, 0] for v in variants])  # (variants, 28)
-        self.kd = np.stack([-v.actuator_biasprm[:, 2] for v in variants])
+        self.variants = variants
+        self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength
+        self._kd_scale = self.variant_params[:, 6:7] * self.variant_params[:, 7:8]
         self.force = np.stack([v.actuator_forcerange[:, 1] for v in variants])
+        self.set_gain_blend(cfg.gain_blend_start)
         s = {n: base.sensor(n) for n in ("l_foot_force", "r_foot_force", "l_foot_pos", "r_foot_pos",
                                           "l_foot_vel", "r_foot_vel")}
         self._sens = {n: (v.adr[0], v.adr[0] + v.dim[0]) for n, v in s.items()}
+
+    def set_gain_blend(self, blend: float) -> None:
+        """Joint gains = blend * hold gains + (1 - blend) * policy gains, times each variant's DR scales."""
+        self.gain_blend = float(np.clip(blend, 0.0, 1.0))
+        r, b = ROBOT, self.gain_blend
+        kp = b * r.hold_kp + (1 - b) * r.kp
+        kd = b * r.hold_kd + (1 - b) * r.kd
+        self.kp, self.kd = self._kp_scale * kp, self._kd_scale * kd  # (variants, 28)
+        for k, m in enumerate(self.variants):
+            m.actuator_gainprm[:, 0] = self.kp[k]
+            m.actuator_biasprm[:, 1] = -self.kp[k]
+            m.actuator_biasprm[:, 2] = -self.kd[k]
 
     def _obs_terms(self) -> list[ObsTerm]:
         return [
@@ -236,6 +257,7 @@ class KuavoLocoEnv(VecEnv):
             # torso mass delta, friction, CoM xyz, kp, kd, strength scale: only the CoM's y flips
             ObsTerm("dynamics", 8, np.arange(8), np.array([1, 1, 1, -1, 1, 1, 1, 1], dtype=float)),
             ObsTerm("action_delay", 1, np.arange(1), np.ones(1)),
+            ObsTerm("gain_blend", 1, np.arange(1), np.ones(1)),
             _vec3("push_force", "y"),
             _vec3("push_torque", "xz"),
         ]
@@ -310,6 +332,7 @@ class KuavoLocoEnv(VecEnv):
         self.phase[~moving] = 0.0
         self.episode_length_buf += 1
         rewards, terminated = self._rewards()
+        self._terminated = terminated
         time_out = self.episode_length_buf.numpy() >= self.max_episode_length
         dones = terminated | time_out
         self.cmd_timer -= cfg.policy_dt
@@ -391,7 +414,8 @@ class KuavoLocoEnv(VecEnv):
             self.q[:, :NUM_ACTIONS] - self.default_q, self.qd[:, :NUM_ACTIONS] * 0.05, self.last_actions,
             self.base_lin_vel * 2.0, self.tau[:, :NUM_ACTIONS] * 0.02, self.qdd[:, :NUM_ACTIONS] * 0.001,
             self.feet_vel.reshape(n, 6), np.clip(self.feet_force / 300.0, 0, 3), np.clip(self.feet_height, -0.5, 1) * 5,
-            np.clip(self.air_time, 0, 2), dyn, self.latency[:, None] * 0.25, self.push[:, :3] / 1000.0,
+            np.clip(self.air_time, 0, 2), dyn, self.latency[:, None] * 0.25, np.full((n, 1), self.gain_blend),
+            self.push[:, :3] / 1000.0,
             self.push[:, 3:] / 100.0,
         ]
         obs = np.clip(np.concatenate(parts, 1), -50.0, 50.0).astype(np.float32)
@@ -426,6 +450,7 @@ class KuavoLocoEnv(VecEnv):
             log["Curriculum/vx_max"] = self.vx_max
             log["Curriculum/wz_max"] = self.wz_max
             log["Curriculum/mean_level"] = float(self.level.mean())
+            log["Curriculum/gain_blend"] = self.gain_blend
         moving = self.commands[:, 0] > 0.1
         if moving.any():
             log["Metrics/vx_error"] = float(np.abs(self.base_lin_vel[moving, 0] - self.commands[moving, 0]).mean())
@@ -441,6 +466,11 @@ class KuavoLocoEnv(VecEnv):
         down = walked < 0.25 * self.commands[done_ids, 0] * cfg.episode_s
         lvl = self.level[done_ids] + up.astype(int) - (down & ~up).astype(int)
         self.level[done_ids] = np.clip(lvl, 0, cfg.terrain.levels - 1)
+        self._fall_history.extend(self._terminated[done_ids].tolist())
+        if len(self._fall_history) >= 2 * self.num_envs:
+            if np.mean(self._fall_history) < cfg.gain_blend_fall_rate and self.gain_blend > 0:
+                self.set_gain_blend(self.gain_blend - cfg.gain_blend_step)
+            self._fall_history.clear()
         w = cfg.rewards.weights
         track = self.episode_sums["tracking_lin_vel"][done_ids].mean() / cfg.episode_s
         if w.get("tracking_lin_vel", 0) > 0 and track > 0.8 * w["tracking_lin_vel"]:

@@ -47,7 +47,7 @@ def env_config(preset: str, seed: int = 0, nthread: int = 2) -> EnvConfig:
 
 def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> dict:
     p = PRESETS[preset]
-    dist = {"class_name": "GaussianDistribution", "init_std": 0.8, "std_type": "log"}
+    dist = {"class_name": "GaussianDistribution", "init_std": 0.5, "std_type": "log"}
     algorithm = {
         "class_name": "training.amp:AMPPPO" if amp else "PPO", "num_learning_epochs": p["epochs"], "num_mini_batches": p["minibatches"],
         "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005,
@@ -90,6 +90,7 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         infos = runner.load(str(ckpt)) or {}
         runner.current_learning_iteration += 1
         env.vx_max, env.wz_max = infos.get("vx_max", env.vx_max), infos.get("wz_max", env.wz_max)
+        env.set_gain_blend(infos.get("gain_blend", env.gain_blend))
         if len(infos.get("levels", [])) == env.num_envs:
             env.level[:] = infos["levels"]
     total = iterations if iterations is not None else PRESETS[preset]["iterations"]
@@ -103,9 +104,9 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         runner.learn(n, init_at_random_ep_len=runner.current_learning_iteration == 0)
         runner.current_learning_iteration += 1
         bar.update(n)
-        bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f}")
+        bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f}")
         atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
-                                   "levels": env.level.tolist(), "wall_s": time.time() - t0})
+                                   "levels": env.level.tolist(), "gain_blend": env.gain_blend, "wall_s": time.time() - t0})
     bar.close()
     env.close()
     return ckpt
