@@ -87,8 +87,7 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
     runner = OnPolicyRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb"), device="cpu")
     ckpt = out / "latest.pt"
     if resume and ckpt.exists():
-        infos = runner.load(str(ckpt)) or {}
-        runner.current_learning_iteration += 1
+        infos = runner.load(str(ckpt)) or {}  # restores the next learning iteration to run
         env.vx_max, env.wz_max = infos.get("vx_max", env.vx_max), infos.get("wz_max", env.wz_max)
         env.set_gain_blend(infos.get("gain_blend", env.gain_blend))
         if len(infos.get("levels", [])) == env.num_envs:

@@ -1,0 +1,103 @@
+"""Teacher environment invariants, the symmetry tables, and the smoke preset training end to end."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from drivers.robot import ROBOT
+from training.env import EnvConfig, KuavoLocoEnv, mirror_augmentation
+from training.rewards import REWARD_TERMS, RewardConfig
+from training.terrain import TerrainConfig, TerrainGrid
+
+
+@pytest.fixture(scope="module")
+def env():
+    torch.set_num_threads(1)
+    e = KuavoLocoEnv(EnvConfig(num_envs=12, episode_s=1.0, terrain=TerrainConfig(levels=2), nthread=1))
+    yield e
+    e.close()
+
+
+def test_shapes_and_groups(env):
+    obs = env.get_observations()
+    assert obs["policy"].shape == (12, env.obs_dim) and obs["amp"].shape == (12, 59)
+    assert sum(t.dim for t in env.terms) == env.obs_dim
+    assert env.num_actions == 26 and env.max_episode_length == 50
+
+
+def test_step_rewards_finite_and_timeouts_reset(env):
+    rng = torch.Generator().manual_seed(0)
+    saw_timeout = False
+    for _ in range(60):
+        obs, rew, dones, extras = env.step(torch.randn(12, 26, generator=rng) * 0.3)
+        assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
+        saw_timeout |= bool(extras["time_outs"].any())
+        assert (env.episode_length_buf[dones] == 0).all()  # done envs restart
+    assert saw_timeout
+    for name in RewardConfig().weights:
+        assert np.isfinite(env.episode_sums[name]).all(), name
+
+
+def test_reward_config_rejects_unknown_terms():
+    with pytest.raises(ValueError, match="unknown reward terms"):
+        RewardConfig(weights={"fly": 1.0}).validate()
+    assert set(RewardConfig().weights) <= set(REWARD_TERMS)
+
+
+def test_mirror_is_an_involution_and_matches_joint_ranges(env):
+    obs = env.get_observations()
+    twice = env.mirror_obs_array(env.mirror_obs_array(obs["policy"]))
+    torch.testing.assert_close(twice, obs["policy"])
+    aug_obs, aug_act = mirror_augmentation(env, obs, torch.ones(12, 26))
+    assert aug_obs.batch_size[0] == 24 and aug_act.shape == (24, 26)
+    lo, hi = ROBOT.lower * ROBOT.mirror_sign, ROBOT.upper * ROBOT.mirror_sign
+    np.testing.assert_allclose(np.minimum(lo, hi)[ROBOT.mirror_perm], ROBOT.lower)
+    np.testing.assert_allclose(np.maximum(lo, hi)[ROBOT.mirror_perm], ROBOT.upper)
+
+
+def test_mirrored_state_gives_mirrored_observation(env):
+    """Spawn a robot at a mirrored pose and compare observations term by term (the proprioceptive part)."""
+    q = ROBOT.default_q.copy()
+    q[:6] += [0.1, 0.05, -0.2, 0.3, -0.1, 0.05]  # bend the left leg only
+    qm = (q * ROBOT.mirror_sign)[ROBOT.mirror_perm]
+    ids = np.array([0, 1])
+    env._reset_envs(ids)
+    for i, pose in zip(ids, (q, qm)):
+        env.state[i, env.layout.qpos][7:] = pose
+        env.state[i, env.layout.qpos][:2] = (0.0, 0.0)
+    env.commands[ids] = [[0.5, 0.3], [0.5, -0.3]]
+    env._refresh_views(ids)
+    obs = env._observations()["policy"][:2]
+    mirrored = env.mirror_obs_array(obs[:1])
+    offset = 0
+    for t in env.terms:
+        if t.name in ("command", "joint_pos", "projected_gravity"):
+            torch.testing.assert_close(mirrored[0, offset:offset + t.dim], obs[1, offset:offset + t.dim],
+                                       atol=1e-5, rtol=0)
+        offset += t.dim
+
+
+def test_gain_curriculum_applies_to_every_variant(env):
+    env.set_gain_blend(0.0)
+    np.testing.assert_allclose(env.variants[0].actuator_gainprm[:, 0], ROBOT.kp)
+    env.set_gain_blend(1.0)
+    np.testing.assert_allclose(env.variants[0].actuator_gainprm[:, 0], ROBOT.hold_kp)
+
+
+def test_terrain_grid_origins_sit_on_their_tiles():
+    g = TerrainGrid.build(TerrainConfig(levels=3))
+    assert g.origins.shape == (3, 6, 2)
+    stairs = g.cfg.types.index("stairs_down")
+    x, y = g.origins[2, stairs]
+    assert g.scene.height_at(x, y) > 0.1  # stairs_down spawns on its platform
+
+
+def test_smoke_preset_trains_end_to_end(tmp_path):
+    from training.teacher import train_teacher
+
+    ckpt = train_teacher("smoke", tmp_path / "teacher", iterations=2, nthread=1)
+    data = torch.load(ckpt, weights_only=False)
+    assert data["iter"] >= 1 and "actor_state_dict" in data and "discriminator_state_dict" in str(list(data))
+    ckpt2 = train_teacher("smoke", tmp_path / "teacher", iterations=3, resume=True, nthread=1)
+    assert torch.load(ckpt2, weights_only=False)["iter"] > data["iter"]
