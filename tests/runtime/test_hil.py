@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -98,9 +99,11 @@ def test_killed_emulator_is_detected_as_stale_joints_and_damps():
         h.link.child.kill()
         t_kill = time.monotonic()
         wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the emulator died")
-        detected = time.monotonic() - t_kill
-        assert detected < max_age + 0.02 + 0.03  # max age + one tick + the last in-flight state
-        assert any("stale input: joint_state" in f for f in h.loop.state.faults)
+        assert time.monotonic() - t_kill < 1.0
+        fault = next(f for f in h.loop.state.faults if "stale input: joint_state" in f)
+        age_ms = float(re.search(r"joint_state (\d+) ms", fault).group(1))
+        # detected at the first tick past the max age: age at detection <= max age + one 20 ms tick
+        assert max_age * 1e3 < age_ms <= max_age * 1e3 + 20 + 5, fault
     finally:
         h.close()
 
