@@ -106,3 +106,35 @@ class ZenohImu:
         """(sensor stamp ns, received ns, message) or None before the first sample."""
         with self._lock:
             return self._latest
+
+
+class ZenohGroundTruthPose:
+    """The emulator's ground-truth base pose as an odometry source (simulation only, clearly labelled)."""
+
+    label = "ground truth (emulator)"
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.session, self.keys = session, keys
+        self._decoder = wire.Decoder("ground truth", wire.MsgType.GROUND_TRUTH)
+        self._lock = threading.Lock()
+        self._latest: tuple[int, wire.GroundTruthMsg] | None = None
+
+    def start(self) -> None:
+        self._sub = self.session.declare_subscriber(self.keys.ground_truth, self._on_gt)
+
+    def stop(self) -> None:
+        self._sub.undeclare()
+
+    def _on_gt(self, sample: zenoh.Sample) -> None:
+        out = self._decoder(sample.payload.to_bytes())
+        if out is not None:
+            with self._lock:
+                self._latest = (out[0].stamp_ns, out[1])
+
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """(stamp ns, position (3,), quaternion wxyz (4,)) or None."""
+        with self._lock:
+            if self._latest is None:
+                return None
+            stamp, msg = self._latest
+        return stamp, msg.pos, msg.quat
