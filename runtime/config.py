@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -71,19 +71,20 @@ class RuntimeConfig:
         return 1.0 / self.rate_hz
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    known = {f.name: f for f in fields(cls)}
-    unknown = set(data) - set(known)
+def _build(default: Any, data: dict[str, Any], where: str) -> Any:
+    """``default`` (a dataclass instance) with the keys in ``data`` replaced, recursively."""
+    known = {f.name for f in fields(default)}
+    unknown = set(data) - known
     if unknown:
         raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
     kwargs = {}
     for name, value in data.items():
-        default = getattr(cls(), name) if name in known else None
-        if is_dataclass(default) and isinstance(value, dict):
-            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        current = getattr(default, name)
+        if is_dataclass(current) and isinstance(value, dict):
+            kwargs[name] = _build(current, value, f"{where}.{name}")
         else:
             kwargs[name] = value
-    return cls(**kwargs)
+    return replace(default, **kwargs)
 
 
 def load_config(path: str | Path | None) -> RuntimeConfig:
@@ -97,7 +98,7 @@ def load_config(path: str | Path | None) -> RuntimeConfig:
             raise ValueError(f"cannot read runtime config {path}: {e}") from None
         if not isinstance(data, dict):
             raise ValueError(f"{path}: the config must be a JSON object")
-        cfg = _build(RuntimeConfig, data, str(path))
+        cfg = _build(RuntimeConfig(), data, str(path))
     cfg.validate()
     return cfg
 

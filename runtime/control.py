@@ -153,15 +153,19 @@ class ControlLoop:
                     pass
                 wake = time.monotonic()
                 lateness = wake - deadline
-                if lateness * 1e3 > self.cfg.safety.overrun_ms:
+                late = lateness * 1e3 > self.cfg.safety.overrun_ms
+                if late:  # woke too late to act on fresh data: hold the last targets
                     self._overrun(lateness)
                 else:
-                    self._consecutive_overruns = 0
                     self._tick(wake, lateness)
                 deadline += period
                 behind = time.monotonic() - deadline
-                if behind > 0:  # skip whole missed periods, keep the phase
+                if behind > 0:  # the work ran past the next deadline: an overrun; skip whole periods
+                    if not late:
+                        self._overrun(behind)
                     deadline += (int(behind / period) + 1) * period
+                elif not late:
+                    self._consecutive_overruns = 0
         except Exception as e:  # never leave the robot driven by a dead loop
             log.exception("control loop crashed")
             self.state.healthy = False
@@ -171,8 +175,8 @@ class ControlLoop:
     def _overrun(self, lateness: float) -> None:
         self._consecutive_overruns += 1
         self.stats.overrun(lateness)
-        if self._last_cmd is not None:
-            self.bus.send(self._last_cmd)  # hold the last targets
+        if self._last_cmd is not None and lateness * 1e3 > self.cfg.safety.overrun_ms:
+            self.bus.send(self._last_cmd)  # a late wake: re-send the last targets, compute nothing
         if self._consecutive_overruns >= self.cfg.safety.overruns_to_damp and self.sm.mode != Mode.DAMP:
             self._fault(f"{self._consecutive_overruns} consecutive overruns", time.monotonic(), None)
 

@@ -1,0 +1,127 @@
+"""Safety layer, state machine blending and the overrun policy, on the real classes."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from drivers.joint_bus import BusHealth, JointCommand, JointState
+from drivers.robot import ROBOT
+from runtime.config import RuntimeConfig, SafetyConfig, WatchdogConfig, load_config
+from runtime.control import ControlLoop
+from runtime.safety import SafetyLayer, check_watchdogs
+from runtime.state_machine import Mode, StateMachine
+
+R = ROBOT
+Z = np.zeros(R.num_joints)
+
+
+def test_clamp_rate_and_torque_limits():
+    s = SafetyLayer(SafetyConfig(max_target_rate_rad_s=10.0))
+    q = R.default_q.copy()
+    s.reset(q)
+    cmd = JointCommand(q + 5.0, Z.copy(), R.hold_kp.copy(), R.hold_kd.copy(), Z.copy())
+    out = s.filter(cmd, q, dt=0.02)
+    assert np.all(out.q <= R.upper) and np.all(out.q >= R.lower)
+    assert np.abs(out.q - q).max() <= 10.0 * 0.02 + 1e-12  # rate limit
+    assert np.all(R.hold_kp * np.abs(out.q - q) <= R.effort_limit + 1e-9)  # torque-aware
+
+
+def test_fall_detection():
+    s = SafetyLayer(SafetyConfig(max_tilt_rad=0.8))
+    assert s.fallen(np.array([0.0, 0.0, -1.0]), 0.85) is None
+    assert "tilt" in s.fallen(np.array([np.sin(1.0), 0.0, -np.cos(1.0)]), 0.85)
+    assert "height" in s.fallen(np.array([0.0, 0.0, -1.0]), 0.3)
+
+
+def test_watchdog_picks_the_most_severe_action():
+    cfg = WatchdogConfig()
+    v = check_watchdogs(cfg, {"joint_state": 10.0, "imu": 500.0, "odometry": None}, {"joint_state", "imu", "odometry"})
+    assert v.action == "damp" and set(v.stale) == {"imu", "odometry"}
+    assert check_watchdogs(cfg, {"joint_state": 10.0, "imu": 5.0}, {"joint_state", "imu"}).action == "ok"
+    assert check_watchdogs(cfg, {"odometry": 900.0}, {"odometry"}).action == "stop_walking"
+
+
+def test_targets_never_jump_through_standup_and_stand():
+    cfg = RuntimeConfig()
+    sm = StateMachine(cfg)
+    q0 = R.default_q + np.random.default_rng(0).uniform(-0.4, 0.4, R.num_joints)  # a slumped pose
+    t = 0.0
+    sm.request("stand", t, q0)
+    prev = q0.copy()
+    max_step = 0.0
+    while sm.mode != Mode.STAND or t < cfg.standup_s + 1.0:
+        t += cfg.period_s
+        cmd = sm.command(t, q0, None)
+        max_step = max(max_step, float(np.abs(cmd.q - prev).max()))
+        prev = cmd.q
+    assert sm.mode == Mode.STAND
+    np.testing.assert_allclose(prev, R.default_q)
+    # a cosine blend over 3 s of at most 0.4 rad moves at most pi/2 * 0.4 / 150 ticks per tick
+    assert max_step <= np.pi / 2 * 0.4 / (cfg.standup_s / cfg.period_s) * 1.05
+
+
+def test_walk_needs_a_policy_and_damp_is_latched():
+    sm = StateMachine(RuntimeConfig(), policy_available=False)
+    ok, why = sm.request("walk", 0.0, Z)
+    assert not ok and "no trained policy" in why
+    sm.request("estop", 0.0, Z)
+    assert sm.mode == Mode.DAMP
+    assert float(sm.command(0.02, Z, None).kp.max()) == 0.0
+    assert sm.request("walk", 0.04, Z)[0] is False and sm.mode == Mode.DAMP
+
+
+def test_config_validation_names_the_key(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text('{"watchdogs": {"imu": {"max_age_ms": 20, "action": "explode"}}}')
+    with pytest.raises(ValueError, match="watchdog imu"):
+        load_config(p)
+    p.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="JSON object"):
+        load_config(p)
+
+
+class _SlowBus:
+    """A real in-process joint bus whose sends take 30 ms: every tick overruns the next deadline."""
+
+    joint_indices = tuple(range(R.num_joints))
+
+    def __init__(self) -> None:
+        self.sent: list[JointCommand] = []
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def send(self, cmd: JointCommand) -> None:
+        self.sent.append(cmd)
+        time.sleep(0.03)
+
+    def latest(self) -> JointState:
+        return JointState(R.default_q.copy(), Z.copy(), Z.copy(), time.monotonic_ns())
+
+    def health(self) -> BusHealth:
+        return BusHealth(True)
+
+
+class _Imu:
+    def latest(self):
+        from drivers.wire import ImuMsg
+        return time.monotonic_ns(), time.monotonic_ns(), ImuMsg(np.zeros(3), np.array([0, 0, 9.81]), np.array([1.0, 0, 0, 0]))
+
+
+def test_consecutive_overruns_damp():
+    cfg = RuntimeConfig()
+    cfg.safety.overruns_to_damp = 3
+    bus = _SlowBus()
+    loop = ControlLoop(cfg, bus, _Imu())
+    loop.start()
+    loop.request("stand")
+    deadline = time.monotonic() + 3.0
+    while loop.state.mode != Mode.DAMP.value and time.monotonic() < deadline:
+        time.sleep(0.01)
+    loop.stop()
+    assert loop.state.mode == Mode.DAMP.value
+    assert any("consecutive overruns" in f for f in loop.state.faults)
+    assert loop.stats.overruns >= 3
