@@ -428,18 +428,26 @@ class KuavoLocoEnv(VecEnv):
         return TensorDict(groups, batch_size=[n])
 
     def _rewards(self) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted sum of the named terms. As legged_gym's ``only_positive_rewards``, the per-step sum of
+        the shaping terms is clipped at zero (events such as termination are added after), so early on,
+        when exploration noise makes the regularisers large, ending the episode never pays."""
         cfg = self.cfg
         height = self.base_pos[:, 2] - self.ground_under_base
         terminated = (height < 0.5) | (self.gravity[:, 2] > -0.5)
-        total = np.zeros(self.num_envs)
+        shaping = np.zeros(self.num_envs)
+        events = np.zeros(self.num_envs)
         for name, weight in cfg.rewards.weights.items():
             if weight == 0.0:
                 continue
             value = REWARD_TERMS[name](self, terminated)
-            scaled = weight * value * (1.0 if name in cfg.rewards.unscaled else cfg.policy_dt)
-            total += scaled
+            if name in cfg.rewards.unscaled:
+                scaled = weight * value
+                events += scaled
+            else:
+                scaled = weight * value * cfg.policy_dt
+                shaping += scaled
             self.episode_sums[name] += scaled
-        return total, terminated
+        return np.maximum(shaping, 0.0) + events, terminated
 
     def _episode_log(self, done_ids: np.ndarray) -> dict[str, float]:
         log = {}
