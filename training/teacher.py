@@ -59,6 +59,8 @@ def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> 
         from training.amp import default_amp_cfg
 
         algorithm["amp_cfg"] = default_amp_cfg(amp_data)
+        # the task reward is dt-scaled (<~0.3 per step); a style coef of 0.3 keeps the two comparable
+        algorithm["amp_cfg"]["style_reward_coef"] = 0.3
     return {
         "num_steps_per_env": p["steps"], "save_interval": 10 ** 9, "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "algorithm": algorithm,
