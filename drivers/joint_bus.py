@@ -81,3 +81,50 @@ class JointBus(Protocol):
         """The newest full-robot state view this bus has (its own joints filled), or None before any."""
 
     def health(self) -> BusHealth: ...
+
+
+class CompositeJointBus:
+    """Several backends as one full-robot bus: each drives and reports its own ``joint_indices``.
+
+    ``latest`` merges the newest state of every backend; its stamp is the OLDEST of them, so a stale
+    backend makes the whole view stale for the runtime's watchdog. Health is the first failing part.
+    """
+
+    def __init__(self, buses: Sequence[JointBus]):
+        owned = [i for b in buses for i in b.joint_indices]
+        if len(owned) != len(set(owned)):
+            raise ValueError("two buses claim the same joint")
+        self.buses = list(buses)
+        self.joint_indices = tuple(sorted(owned))
+
+    def start(self) -> None:
+        for b in self.buses:
+            b.start()
+
+    def stop(self) -> None:
+        for b in self.buses:
+            b.stop()
+
+    def send(self, cmd: JointCommand) -> None:
+        for b in self.buses:
+            b.send(cmd)
+
+    def latest(self) -> JointState | None:
+        parts = [(b, b.latest()) for b in self.buses]
+        if any(st is None for _, st in parts):
+            return None
+        first = parts[0][1]
+        q, qd, tau = first.q.copy(), first.qd.copy(), first.tau.copy()
+        for b, st in parts[1:]:
+            i = list(b.joint_indices)
+            q[i], qd[i], tau[i] = st.q[i], st.qd[i], st.tau[i]
+        return JointState(q, qd, tau, min(st.stamp_ns for _, st in parts), max(st.received_ns for _, st in parts))
+
+    def health(self) -> BusHealth:
+        counters: dict[str, int] = {}
+        for b in self.buses:
+            h = b.health()
+            counters.update({f"{type(b).__name__}.{k}": v for k, v in h.counters.items() if isinstance(v, int)})
+            if not h.ok:
+                return BusHealth(False, f"{type(b).__name__}: {h.reason}", counters, h.faulted_joints)
+        return BusHealth(True, "", counters)

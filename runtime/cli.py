@@ -41,6 +41,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
+    p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
+                   help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
+                        "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
     p.add_argument("--teleop-endpoint", default=None,
                    help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
@@ -107,9 +110,10 @@ class Run:
         # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
         self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
         self.teleop_session = open_session(listen=[self.teleop_endpoint])
-        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect)
+        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect,
+                              extra_args=["--can-port", "0"] if args.bus == "can" else None)
         self.link = link
-        bus, imu = ZenohJointBus(link.session, link.keys), ZenohImu(link.session, link.keys)
+        bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
         gt = ZenohGroundTruthPose(link.session, link.keys)
         for part in (bus, imu, gt):
             part.start()
@@ -140,6 +144,23 @@ class Run:
             for part in (bus, imu, gt):
                 part.stop()
             link.close()
+
+    def joint_bus(self, link):
+        from drivers.zenoh_bus import ZenohJointBus
+
+        if self.args.bus == "zenoh":
+            return ZenohJointBus(link.session, link.keys)
+        from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
+        from drivers.joint_bus import CompositeJointBus
+
+        port = link.control("status").get("can_port")
+        if port is None:
+            raise SystemExit("guidewalk-run: the emulator serves no CAN motors (start it with --can-port)")
+        can_bus = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
+                                           rate_hz=self.cfg.can_rate_hz))
+        ethercat = ZenohJointBus(link.session, link.keys, joint_indices=ROBOT.joints_on("ethercat"))
+        self.event("joint_bus", {"can": list(can_bus.joint_indices), "ethercat_via_zenoh": list(ethercat.joint_indices)})
+        return CompositeJointBus([ethercat, can_bus])
 
     def start_teleop(self, loop: ControlLoop, keys):
         from runtime.teleop import TeleopBounds, TeleopServer

@@ -47,6 +47,7 @@ class RuntimeConfig:
     default_time_budget_s: float = 30.0
     torch_threads: int = 1
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
+    can_rate_hz: float = 250.0  # CAN command/feedback cycle (Leju's SDK runs 250 Hz; see bench/can_bus.py)
     cpu_affinity: list[int] | None = None
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     watchdogs: WatchdogConfig = field(default_factory=WatchdogConfig)

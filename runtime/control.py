@@ -107,6 +107,7 @@ class ControlLoop:
         self._walk_started: float | None = None
         self.required_inputs = {"joint_state", "imu"}
         self.rt_report: dict | None = None
+        self._bus_unhealthy_since: float | None = None
 
     # --- thread-safe API for the slow side ---------------------------------------------------
     def request(self, op: str, reason: str = "") -> None:
@@ -222,6 +223,16 @@ class ControlLoop:
             self._fault("stale input: " + ", ".join(f"{k} {v:.0f} ms" for k, v in verdict.stale.items()), wake, q)
         elif verdict.action == "stop_walking" and sm.mode == Mode.WALK:
             sm.request("stand", wake, q, "stale input: " + ", ".join(verdict.stale))
+        if sm.mode not in (Mode.DAMP, Mode.PASSIVE):
+            # a bus fault (motor error, bus-off, silence) damps once it persists for the joint-state max age:
+            # single lost replies are the bus manager's business, a motor that stays faulted is ours
+            health = self.bus.health()
+            if health.ok:
+                self._bus_unhealthy_since = None
+            else:
+                self._bus_unhealthy_since = self._bus_unhealthy_since or wake
+                if (wake - self._bus_unhealthy_since) * 1e3 >= self.cfg.watchdogs.joint_state.max_age_ms:
+                    self._fault(f"joint bus: {health.reason}", wake, q)
         if imu is not None and sm.mode in (Mode.STAND, Mode.WALK, Mode.STANDUP):
             fall = self.safety.fallen(gravity, None)
             if fall is not None:

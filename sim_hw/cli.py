@@ -31,6 +31,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--reorder", type=float, default=0.0, help="command reordering probability")
     p.add_argument("--motor-timeout-ms", type=float, default=100.0)
     p.add_argument("--harness", action="store_true", help="start hanging in a gantry spring until released")
+    p.add_argument("--can-port", type=int, default=None,
+                   help="serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1:PORT (0 = any free port)")
     p.add_argument("--endpoint", default=loopback_endpoint(DEFAULT_SIM_PORT), help="zenoh listen endpoint")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S wall seconds (0 = run until Ctrl-C)")
@@ -54,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     faults = Faults(args.latency_ms, args.jitter_ms, args.sensor_latency_ms, args.loss, args.reorder)
     cfg = EmulatorConfig(scene=args.scene, seed=args.seed, clock=args.clock, speed=args.speed,
-                         motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, endpoint=args.endpoint,
+                         motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
+                         endpoint=args.endpoint,
                          prefix=args.prefix, faults=faults)
     try:
         cfg.validate()

@@ -72,6 +72,7 @@ class EmulatorConfig:
     ground_truth_rate_hz: float = 100.0
     motor_timeout_ms: float = 100.0
     harness: bool = False  # hang the robot in a gantry spring until released
+    can_port: int | None = None  # serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1 (0 = any)
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
@@ -87,6 +88,8 @@ class EmulatorConfig:
             rate = getattr(self, name)
             if not (0 < rate <= 1.0 / self.dt):
                 raise ValueError(f"{name} {rate} must be in (0, {1.0 / self.dt:g}]")
+        if self.can_port is not None and (self.clock != "realtime" or not (0 <= self.can_port < 65536)):
+            raise ValueError("CAN motors need the realtime clock and a port in [0, 65535] (0 = any free port)")
         if not (1.0 <= self.motor_timeout_ms <= 10000):
             raise ValueError("motor_timeout_ms must be within [1, 10000]")
         self.faults.validate()
@@ -144,6 +147,12 @@ class HardwareEmulator:
                        "imu": max(1, round(steps_per_s / cfg.imu_rate_hz)),
                        "gt": max(1, round(steps_per_s / cfg.ground_truth_rate_hz))}
         self._step_count = 0
+        self.can_bank = self.can_server = None
+        if cfg.can_port is not None:
+            from sim_hw.can_motors import CanMotorBank, SocketcandServer
+
+            self.can_bank = CanMotorBank(robot, seed=cfg.seed, range_faults=False)
+            self.can_server = SocketcandServer("127.0.0.1", cfg.can_port, motors=self.can_bank)
 
     # --- clock ------------------------------------------------------------------------------
     def now_ns(self) -> int:
@@ -162,6 +171,9 @@ class HardwareEmulator:
         self._keymap = {"state": self.keys.joint_state, "imu": self.keys.imu, "gt": self.keys.ground_truth}
         self._sub = s.declare_subscriber(self.keys.joint_cmd, self._on_command)
         self._queryable = s.declare_queryable(self.keys.sim_control, zenoh.handlers.FifoChannel(64))
+        if self.can_server is not None:
+            self.can_server.start()
+            log.info("CAN motors served as socketcand on 127.0.0.1:%d", self.can_server.port)
         self._running.set()
         self._threads = [threading.Thread(target=self._physics_loop, name="emulator-physics", daemon=True),
                          threading.Thread(target=self._control_loop, name="emulator-control", daemon=True)]
@@ -173,6 +185,8 @@ class HardwareEmulator:
         self._running.clear()
         for t in self._threads:
             t.join(timeout=2.0)
+        if self.can_server is not None:
+            self.can_server.stop()
         if self._session is not None:
             self._sub.undeclare()
             self._queryable.undeclare()
@@ -223,9 +237,16 @@ class HardwareEmulator:
     def _tick(self) -> None:
         now = self.now_ns()
         self._apply_due_commands(now)
+        k = self._step_count + 1
+        bank = self.can_bank
+        if bank is not None and k % 2 == 1:  # CAN motors: 500 Hz exchange with the physics
+            tg = bank.targets()
+            self.sim.drives.override = (tg.joint_indices, tg.q, tg.qd, tg.kp, tg.kd, tg.tau_ff)
         self.sim.step()
-        self._step_count += 1
-        k = self._step_count
+        self._step_count = k
+        if bank is not None and k % 2 == 0:
+            d = self.sim.data
+            bank.update_measurements(d.qpos[7:], d.qvel[6:], d.ctrl)
         if k % self._every["state"] == 0:
             s = self.sim.joint_state()
             self._emit("state", wire.JointStateMsg(s.q, s.qd, s.tau, s.damping, self._applied_seq,
@@ -349,7 +370,8 @@ class HardwareEmulator:
                    "rtf": round(self.stats.rtf, 3), "paused": self._paused, "harness": self.sim.harness.engaged,
                    "damping": self.sim.drives.damping, "counters": dict(self.stats.counters),
                    "bad_commands": dict(self._cmd_decoder.rejected), "faults": asdict(self.faults),
-                   "fallen": self.sim.fallen()}
+                   "fallen": self.sim.fallen(),
+                   "can_port": None if self.can_server is None else self.can_server.port}
             if req.get("qpos"):
                 out["qpos"] = self._on_physics_thread(lambda: self.sim.data.qpos.tolist())
             return out
@@ -390,7 +412,30 @@ class HardwareEmulator:
                     self.sim.harness.anchor = self.sim.data.qpos[:3].copy()
             self._on_physics_thread(toggle)
             return {"harness": op == "engage_harness"}
+        if op in ("can_error", "can_silent", "can_bus_off", "can_clear"):
+            return self._can_fault(op, req)
         raise ValueError(f"unknown op {op!r}")
+
+    def _can_fault(self, op: str, req: dict[str, Any]) -> dict[str, Any]:
+        """Fault injection on the emulated CAN motors (a motor error code, a silent motor, a bus-off bus)."""
+        if self.can_bank is None:
+            raise ValueError("this emulator serves no CAN motors (--can-port)")
+        if op == "can_bus_off":
+            self.can_server.set_bus_off(bool(req.get("on", True)))
+            return {"bus_off": bool(req.get("on", True))}
+        motor = req.get("motor_id")
+        if motor not in self.can_bank.motors:
+            raise ValueError(f"motor_id must be one of {sorted(self.can_bank.motors)}")
+        if op == "can_error":
+            code = req.get("code")
+            if not isinstance(code, int) or not (1 <= code <= 0xFF):
+                raise ValueError("code must be an error code in [1, 255]")
+            self.can_bank.inject_error(motor, code, bool(req.get("persistent", False)))
+        elif op == "can_silent":
+            self.can_bank.set_silent(motor, bool(req.get("on", True)))
+        else:
+            self.can_bank.clear_injected(motor)
+        return {"motor_id": motor}
 
     def _lockstep(self, req: dict[str, Any]) -> dict[str, Any]:
         if self.cfg.clock != "lockstep":

@@ -55,6 +55,8 @@ class MotorDrives:
     command: JointCommand | None = None
     last_command_time: float = -np.inf
     damping: bool = True  # drives power up in damping until the first command
+    # joints driven by another transport (emulated CAN motors): (indices, q, qd, kp, kd, tau_ff)
+    override: tuple[np.ndarray, ...] | None = None
 
     def accept(self, cmd: JointCommand, t: float) -> None:
         self.command = cmd
@@ -66,9 +68,14 @@ class MotorDrives:
         if self.command is None or t - self.last_command_time > self.timeout_s:
             self.damping = True
             z = np.zeros_like(q)
-            return pd_torque(z, z, z, qd, z, r.kd, z, r.effort_limit, r.velocity_limit)
-        c = self.command
-        return pd_torque(c.q, q, c.qd, qd, c.kp, c.kd, c.tau_ff, r.effort_limit, r.velocity_limit)
+            tau = pd_torque(z, z, z, qd, z, r.kd, z, r.effort_limit, r.velocity_limit)
+        else:
+            c = self.command
+            tau = pd_torque(c.q, q, c.qd, qd, c.kp, c.kd, c.tau_ff, r.effort_limit, r.velocity_limit)
+        if self.override is not None:
+            i, oq, oqd, okp, okd, off = self.override
+            tau[i] = pd_torque(oq, q[i], oqd, qd[i], okp, okd, off, r.effort_limit[i], r.velocity_limit[i])
+        return tau
 
 
 @dataclass
