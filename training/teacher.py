@@ -47,7 +47,7 @@ def env_config(preset: str, seed: int = 0, nthread: int = 2) -> EnvConfig:
 
 def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> dict:
     p = PRESETS[preset]
-    dist = {"class_name": "GaussianDistribution", "init_std": 0.5, "std_type": "log"}
+    dist = {"class_name": "GaussianDistribution", "init_std": 0.2, "std_type": "log"}
     algorithm = {
         "class_name": "training.amp:AMPPPO" if amp else "PPO", "num_learning_epochs": p["epochs"], "num_mini_batches": p["minibatches"],
         "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005,
