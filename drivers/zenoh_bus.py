@@ -81,60 +81,54 @@ class ZenohJointBus:
         return BusHealth(True, "", counters)
 
 
-class ZenohImu:
-    """Latest IMU sample from the IMU topic (gyro rad/s, specific force m/s², quat w,x,y,z)."""
+class _LatestSubscriber:
+    """Keeps the newest strictly-decoded message of one type from one key: (sensor stamp, received, message)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys):
-        self.session, self.keys = session, keys
-        self._decoder = wire.Decoder("imu", wire.MsgType.IMU)
+    def __init__(self, session: zenoh.Session, key: str, msg_type: wire.MsgType, name: str):
+        self.session, self.key = session, key
+        self._decoder = wire.Decoder(name, msg_type)
         self._lock = threading.Lock()
-        self._latest: tuple[int, int, wire.ImuMsg] | None = None
+        self._latest: tuple[int, int, wire.Message] | None = None
 
     def start(self) -> None:
-        self._sub = self.session.declare_subscriber(self.keys.imu, self._on_imu)
+        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
 
     def stop(self) -> None:
         self._sub.undeclare()
 
-    def _on_imu(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         out = self._decoder(sample.payload.to_bytes())
         if out is not None:
             with self._lock:
                 self._latest = (out[0].stamp_ns, time.monotonic_ns(), out[1])
 
-    def latest(self) -> tuple[int, int, wire.ImuMsg] | None:
-        """(sensor stamp ns, received ns, message) or None before the first sample."""
+    def latest_message(self) -> tuple[int, int, wire.Message] | None:
         with self._lock:
             return self._latest
 
 
-class ZenohGroundTruthPose:
+class ZenohImu(_LatestSubscriber):
+    """Latest IMU sample (gyro rad/s, specific force m/s², quat w,x,y,z): ``latest()`` -> (stamp, received, ImuMsg)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        super().__init__(session, keys.imu, wire.MsgType.IMU, "imu")
+
+    def latest(self) -> tuple[int, int, wire.ImuMsg] | None:
+        return self.latest_message()
+
+
+class ZenohGroundTruthPose(_LatestSubscriber):
     """The emulator's ground-truth base pose as an odometry source (simulation only, clearly labelled)."""
 
     label = "ground truth (emulator)"
 
     def __init__(self, session: zenoh.Session, keys: Keys):
-        self.session, self.keys = session, keys
-        self._decoder = wire.Decoder("ground truth", wire.MsgType.GROUND_TRUTH)
-        self._lock = threading.Lock()
-        self._latest: tuple[int, wire.GroundTruthMsg] | None = None
-
-    def start(self) -> None:
-        self._sub = self.session.declare_subscriber(self.keys.ground_truth, self._on_gt)
-
-    def stop(self) -> None:
-        self._sub.undeclare()
-
-    def _on_gt(self, sample: zenoh.Sample) -> None:
-        out = self._decoder(sample.payload.to_bytes())
-        if out is not None:
-            with self._lock:
-                self._latest = (out[0].stamp_ns, out[1])
+        super().__init__(session, keys.ground_truth, wire.MsgType.GROUND_TRUTH, "ground truth")
 
     def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
         """(stamp ns, position (3,), quaternion wxyz (4,)) or None."""
-        with self._lock:
-            if self._latest is None:
-                return None
-            stamp, msg = self._latest
+        out = self.latest_message()
+        if out is None:
+            return None
+        stamp, _, msg = out
         return stamp, msg.pos, msg.quat

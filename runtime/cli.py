@@ -95,7 +95,7 @@ class Run:
         log.info("%s %s", kind, data)
 
     async def main(self) -> int:
-        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
+        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu
         from runtime.policy_runner import PolicyRunner
         from runtime.recorder import FlightRecorder
         from runtime.sim_link import start_emulator

@@ -9,6 +9,19 @@ import pytest
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
 
 
+def _wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.005)
+
+
+@pytest.fixture(scope="session")
+def wait_for() -> Callable[[Callable[[], bool], float, str], None]:
+    """``wait_for(predicate, timeout_s, what)``: poll until true, fail naming ``what``."""
+    return _wait_for
+
+
 @pytest.fixture
 def emulator_factory() -> Iterator[Callable]:
     """Start in-process ``HardwareEmulator``s on free ports; stopped at teardown."""
@@ -52,3 +65,71 @@ def client_factory() -> Iterator[Callable]:
     yield make
     for s in sessions:
         s.close()
+
+
+class Hil:
+    """The runtime's control loop against a real emulator subprocess (zenoh, or zenoh + socketcand CAN)."""
+
+    def __init__(self, prefix: str, bus: str = "zenoh"):
+        from drivers.joint_bus import CompositeJointBus
+        from drivers.robot import ROBOT
+        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
+        from runtime.config import RuntimeConfig
+        from runtime.control import ControlLoop
+        from runtime.sim_link import start_emulator
+
+        self.cfg = RuntimeConfig()
+        self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=["--can-port", "0"] if bus == "can" else None)
+        keys = self.link.keys
+        if bus == "can":
+            from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
+
+            port = self.link.control("status")["can_port"]
+            self.can = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
+                                                rate_hz=self.cfg.can_rate_hz))
+            ethercat = ZenohJointBus(self.link.session, keys, joint_indices=ROBOT.joints_on("ethercat"))
+            self.bus = CompositeJointBus([ethercat, self.can])
+        else:
+            self.bus = ZenohJointBus(self.link.session, keys)
+        self.imu, self.gt = ZenohImu(self.link.session, keys), ZenohGroundTruthPose(self.link.session, keys)
+        for p in (self.bus, self.imu, self.gt):
+            p.start()
+        self.events: list[tuple[str, dict]] = []
+        self.loop = ControlLoop(self.cfg, self.bus, self.imu, pose=self.gt,
+                                on_event=lambda k, d: self.events.append((k, d)))
+        _wait_for(lambda: self.bus.latest() is not None and self.imu.latest() is not None, 10, "first sensor data")
+        self.loop.start()
+
+    def stand(self) -> None:
+        from runtime.state_machine import Mode
+
+        self.loop.request("stand")
+        _wait_for(lambda: self.loop.state.mode == Mode.STAND.value, 10, "STAND")
+        self.link.control("release_harness")
+
+    def close(self) -> None:
+        self.loop.stop()
+        for p in (self.bus, self.imu, self.gt):
+            p.stop()
+        self.link.close()
+
+
+@pytest.fixture
+def hil_factory() -> Iterator[Callable[..., Hil]]:
+    made: list[Hil] = []
+
+    def make(prefix: str, bus: str = "zenoh") -> Hil:
+        made.append(Hil(prefix, bus))
+        return made[-1]
+
+    yield make
+    for h in made:
+        h.close()
+
+
+@pytest.fixture(scope="module")
+def hil() -> Iterator[Hil]:
+    """One zenoh HIL rig shared by a test module (boot, stand, e-stop in sequence)."""
+    h = Hil(f"hil{time.monotonic_ns() % 100000}")
+    yield h
+    h.close()

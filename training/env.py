@@ -389,7 +389,7 @@ class KuavoLocoEnv(VecEnv):
 
     def _refresh_views(self, ids: np.ndarray) -> None:
         """After resets, recompute the views of the reset envs from their new state."""
-        qpos, qvel = self.state[:, self.layout.qpos], self.state[:, self.layout.qvel]
+        qpos = self.state[:, self.layout.qpos]
         self.base_pos[ids], self.base_quat[ids] = qpos[ids, :3], qpos[ids, 3:7]
         self.rot[ids] = _quat_to_mat(self.base_quat[ids])
         self.base_lin_vel[ids] = 0.0

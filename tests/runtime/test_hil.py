@@ -9,52 +9,9 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
-from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
 from runtime.config import RuntimeConfig
-from runtime.control import ControlLoop
-from runtime.sim_link import start_emulator
 from runtime.state_machine import Mode
-
-
-def wait_for(pred, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.005)
-
-
-class Hil:
-    def __init__(self, prefix: str):
-        self.link = start_emulator("flat", 0, 2.0, prefix)
-        self.bus, self.imu = ZenohJointBus(self.link.session, self.link.keys), ZenohImu(self.link.session, self.link.keys)
-        self.gt = ZenohGroundTruthPose(self.link.session, self.link.keys)
-        for p in (self.bus, self.imu, self.gt):
-            p.start()
-        self.events: list[tuple[str, dict]] = []
-        self.loop = ControlLoop(RuntimeConfig(), self.bus, self.imu, pose=self.gt,
-                                on_event=lambda k, d: self.events.append((k, d)))
-        wait_for(lambda: self.bus.latest() is not None and self.imu.latest() is not None, 10, "first sensor data")
-        self.loop.start()
-
-    def stand(self) -> None:
-        self.loop.request("stand")
-        wait_for(lambda: self.loop.state.mode == Mode.STAND.value, 10, "STAND")
-        self.link.control("release_harness")
-
-    def close(self) -> None:
-        self.loop.stop()
-        for p in (self.bus, self.imu, self.gt):
-            p.stop()
-        self.link.close()
-
-
-@pytest.fixture(scope="module")
-def hil():
-    h = Hil("hil")
-    yield h
-    h.close()
 
 
 def test_boot_standup_and_stand_ten_seconds(hil):
@@ -72,7 +29,7 @@ def test_boot_standup_and_stand_ten_seconds(hil):
     assert s["ticks"] > 600 and s["lateness_ms"]["p50"] < 1.0
 
 
-def test_walk_is_refused_without_a_trained_policy(hil):
+def test_walk_is_refused_without_a_trained_policy(hil, wait_for):
     hil.loop.request("walk")
     wait_for(lambda: any(k == "request" and d["op"] == "walk" for k, d in hil.events), 2, "walk answer")
     answer = [d for k, d in hil.events if k == "request" and d["op"] == "walk"][-1]
@@ -80,7 +37,7 @@ def test_walk_is_refused_without_a_trained_policy(hil):
     assert hil.loop.state.mode == Mode.STAND.value
 
 
-def test_estop_damps_within_one_tick(hil):
+def test_estop_damps_within_one_tick(hil, wait_for):
     assert hil.loop.state.mode == Mode.STAND.value
     ticks = hil.loop.state.ticks
     hil.loop.estop()
@@ -90,22 +47,19 @@ def test_estop_damps_within_one_tick(hil):
     assert "e-stop" in hil.loop.state.faults
 
 
-def test_killed_emulator_is_detected_as_stale_joints_and_damps():
-    h = Hil("hilkill")
-    try:
-        h.stand()
-        time.sleep(0.5)
-        max_age = RuntimeConfig().watchdogs.joint_state.max_age_ms / 1e3
-        h.link.child.kill()
-        t_kill = time.monotonic()
-        wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the emulator died")
-        assert time.monotonic() - t_kill < 1.0
-        fault = next(f for f in h.loop.state.faults if "stale input: joint_state" in f)
-        age_ms = float(re.search(r"joint_state (\d+) ms", fault).group(1))
-        # detected at the first tick past the max age: age at detection <= max age + one 20 ms tick
-        assert max_age * 1e3 < age_ms <= max_age * 1e3 + 20 + 5, fault
-    finally:
-        h.close()
+def test_killed_emulator_is_detected_as_stale_joints_and_damps(hil_factory, wait_for):
+    h = hil_factory("hilkill")
+    h.stand()
+    time.sleep(0.5)
+    max_age = RuntimeConfig().watchdogs.joint_state.max_age_ms / 1e3
+    h.link.child.kill()
+    t_kill = time.monotonic()
+    wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the emulator died")
+    assert time.monotonic() - t_kill < 1.0
+    fault = next(f for f in h.loop.state.faults if "stale input: joint_state" in f)
+    age_ms = float(re.search(r"joint_state (\d+) ms", fault).group(1))
+    # detected at the first tick past the max age: age at detection <= max age + one 20 ms tick
+    assert max_age * 1e3 < age_ms <= max_age * 1e3 + 20 + 5, fault
 
 
 def test_guidewalk_run_sim_writes_the_run_folder(tmp_path):

@@ -5,55 +5,17 @@ import time
 
 import pytest
 
-from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
 from drivers.joint_bus import CompositeJointBus
 from drivers.robot import ROBOT
-from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
-from runtime.config import RuntimeConfig
-from runtime.control import ControlLoop
-from runtime.sim_link import start_emulator
+from drivers.zenoh_bus import ZenohJointBus
 from runtime.state_machine import Mode
 
 
-def wait_for(pred, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.005)
-
-
-class CanHil:
-    def __init__(self, prefix: str):
-        self.cfg = RuntimeConfig()
-        self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=["--can-port", "0"])
-        port = self.link.control("status")["can_port"]
-        self.can = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
-                                            rate_hz=self.cfg.can_rate_hz))
-        self.ethercat = ZenohJointBus(self.link.session, self.link.keys, joint_indices=ROBOT.joints_on("ethercat"))
-        self.bus = CompositeJointBus([self.ethercat, self.can])
-        self.imu = ZenohImu(self.link.session, self.link.keys)
-        self.gt = ZenohGroundTruthPose(self.link.session, self.link.keys)
-        for p in (self.bus, self.imu, self.gt):
-            p.start()
-        self.loop = ControlLoop(self.cfg, self.bus, self.imu, pose=self.gt)
-        wait_for(lambda: self.bus.latest() is not None and self.imu.latest() is not None, 10, "sensor data")
-        self.loop.start()
-        self.loop.request("stand")
-        wait_for(lambda: self.loop.state.mode == Mode.STAND.value, 10, "STAND")
-        self.link.control("release_harness")
-
-    def close(self) -> None:
-        self.loop.stop()
-        for p in (self.bus, self.imu, self.gt):
-            p.stop()
-        self.link.close()
-
-
 @pytest.fixture
-def hil():
-    h = CanHil(f"can{time.monotonic_ns() % 100000}")
-    yield h
-    h.close()
+def hil(hil_factory):
+    h = hil_factory(f"can{time.monotonic_ns() % 100000}", bus="can")
+    h.stand()
+    return h
 
 
 def test_buses_split_the_joints_as_the_bus_map_says():
@@ -72,14 +34,14 @@ def test_stand_ten_seconds_through_can(hil):
     assert counters["received"] > 10 * hil.cfg.can_rate_hz * 14 * 0.5  # at least half the replies, on a loaded box
 
 
-def test_injected_motor_error_is_reported_and_the_runtime_damps(hil):
+def test_injected_motor_error_is_reported_and_the_runtime_damps(hil, wait_for):
     hil.link.control("can_error", motor_id=0x03, code=0x0A, persistent=True)  # left elbow: winding over-temperature
     wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 2, "DAMP after a motor error")
     assert any("joint bus" in f for f in hil.loop.state.faults)
     assert ROBOT.joint_names.index("zarm_l4_joint") in hil.can.health().faulted_joints
 
 
-def test_silent_bus_is_detected_within_the_max_age(hil):
+def test_silent_bus_is_detected_within_the_max_age(hil, wait_for):
     hil.link.control("can_bus_off", on=True)
     t0 = time.monotonic()
     wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the bus went silent")

@@ -15,7 +15,7 @@ from drivers.joint_bus import JointCommand
 from drivers.pd_law import pd_step_rise_time
 from drivers.robot import ROBOT
 from drivers.zenoh_bus import ZenohJointBus
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, request
+from drivers.zenoh_link import free_port, loopback_endpoint, request
 from sim_hw.emulator import Faults
 from sim_hw.physics import EmulatedRobot
 
