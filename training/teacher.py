@@ -88,6 +88,13 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
     cfg = train_config(preset, amp)
     runner = OnPolicyRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb"), device="cpu")
     ckpt = out / "latest.pt"
+    if not (resume and ckpt.exists()):
+        # start from "do nothing": zero mean actions hold the default pose (stable at the curriculum's
+        # initial hold gains), so early episodes teach balance instead of recovering from random offsets
+        last = runner.alg.actor.mlp[-1]
+        with torch.no_grad():
+            last.weight.mul_(0.01)
+            last.bias.zero_()
     if resume and ckpt.exists():
         infos = runner.load(str(ckpt)) or {}  # restores the next learning iteration to run
         env.vx_max, env.wz_max = infos.get("vx_max", env.vx_max), infos.get("wz_max", env.wz_max)
