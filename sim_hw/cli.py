@@ -39,6 +39,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--snapshot", metavar="PNG", help="render the scene with the robot at home to PNG and exit")
     p.add_argument("--viewer", action="store_true", help="open the interactive MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--lidar-ports", type=int, nargs=2, metavar=("POINTS", "IMU"), default=None,
+                   help="emulate the MID-360: Livox SDK2 UDP packets to 127.0.0.1 on these ports (e.g. 56301 56401)")
+    p.add_argument("--lidar-rate", type=float, default=20000.0, help="emulated LiDAR points per second")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process dies (set by guidewalk-run for its child emulator)")
     return p.parse_args(argv)
@@ -57,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     faults = Faults(args.latency_ms, args.jitter_ms, args.sensor_latency_ms, args.loss, args.reorder)
     cfg = EmulatorConfig(scene=args.scene, seed=args.seed, clock=args.clock, speed=args.speed,
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
+                         lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
                          endpoint=args.endpoint,
                          prefix=args.prefix, faults=faults)
     try:

@@ -73,6 +73,8 @@ class EmulatorConfig:
     motor_timeout_ms: float = 100.0
     harness: bool = False  # hang the robot in a gantry spring until released
     can_port: int | None = None  # serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1 (0 = any)
+    lidar_ports: tuple[int, int] | None = None  # emulated MID-360: (point, IMU) UDP ports on 127.0.0.1
+    lidar_point_rate: float = 20000.0  # points/s (native 200k; 20k keeps the 1 kHz loop real time here)
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
@@ -147,6 +149,12 @@ class HardwareEmulator:
                        "imu": max(1, round(steps_per_s / cfg.imu_rate_hz)),
                        "gt": max(1, round(steps_per_s / cfg.ground_truth_rate_hz))}
         self._step_count = 0
+        self.lidar = None
+        if cfg.lidar_ports is not None:
+            from sim_hw.lidar import LivoxUdpSender, Mid360Emulator
+
+            sender = LivoxUdpSender("127.0.0.1", *cfg.lidar_ports)
+            self.lidar = Mid360Emulator(sender, point_rate=cfg.lidar_point_rate, imu_rate_hz=200)
         self.can_bank = self.can_server = None
         if cfg.can_port is not None:
             from sim_hw.can_motors import CanMotorBank, SocketcandServer
@@ -254,10 +262,24 @@ class HardwareEmulator:
         if k % self._every["imu"] == 0:
             i = self.sim.imu()
             self._emit("imu", wire.ImuMsg(i.gyro, i.acc, i.quat), now)
+        if self.lidar is not None:
+            self._lidar_step(k)
         if k % self._every["gt"] == 0:
             pos, quat, lin, ang = self.sim.ground_truth()
             self._emit("gt", wire.GroundTruthMsg(self.sim.time, pos, quat, lin, ang), now)
         self._flush_outbox(self.now_ns())
+
+    def _lidar_step(self, k: int) -> None:
+        """Points due this tick, and the sensor's own IMU at 200 Hz (the body's rates in the LiDAR frame)."""
+        sim = self.sim
+        self.lidar.step(sim.model, sim.data, sim.time)
+        if k % 5 == 0:
+            site = sim.data.site("lidar")
+            r_world_lidar = site.xmat.reshape(3, 3)
+            r_world_base = sim.data.body("base_link").xmat.reshape(3, 3)
+            gyro = r_world_lidar.T @ (r_world_base @ sim.data.qvel[3:6])
+            acc = r_world_lidar.T @ np.array([0.0, 0.0, 9.81])  # gravity reaction; motion terms left out
+            self.lidar.emit_imu(sim.time, gyro, acc)
 
     def _emit(self, kind: str, msg: wire.Message, now: int) -> None:
         stamp = time.monotonic_ns() if self.cfg.clock == "realtime" else now

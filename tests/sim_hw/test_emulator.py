@@ -170,3 +170,19 @@ def test_cli_rejects_bad_config():
     out = subprocess.run([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--loss", "3"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "cmd_loss" in out.stderr
+
+
+def test_emulated_lidar_streams_livox_packets_to_a_receiver(emulator_factory):
+    from drivers.livox import LivoxReceiver
+
+    with LivoxReceiver(point_port=0, imu_port=0) as rx:
+        emu = emulator_factory(scene="course", lidar_ports=(rx.point_address[1], rx.imu_address[1]))
+        frames = [rx.get_frame(timeout=3.0) for _ in range(3)]
+        assert all(f is not None for f in frames)
+        imu = rx.get_imu(timeout=1.0)
+    assert emu.stats.counters["published"] > 0
+    for f in frames[1:]:
+        assert 1000 < len(f.points) <= 20000 * 0.1 + 96  # ~20k pts/s in 100 ms windows
+        r = np.linalg.norm(f.points, axis=1)
+        assert r.min() >= 0.1 and np.isfinite(r).all()  # blind zone respected
+    assert imu is not None and abs(np.linalg.norm(imu.acc) - 9.81) < 0.3
