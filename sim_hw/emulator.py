@@ -75,6 +75,7 @@ class EmulatorConfig:
     can_port: int | None = None  # serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1 (0 = any)
     lidar_ports: tuple[int, int] | None = None  # emulated MID-360: (point, IMU) UDP ports on 127.0.0.1
     lidar_point_rate: float = 20000.0  # points/s (native 200k; 20k keeps the 1 kHz loop real time here)
+    depth_camera: bool = False  # render the head depth camera (320x180 at 30 Hz) and publish it on zenoh
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
@@ -183,13 +184,22 @@ class HardwareEmulator:
             self.can_server.start()
             log.info("CAN motors served as socketcand on 127.0.0.1:%d", self.can_server.port)
         self._running.set()
+        self._depth = None
         self._threads = [threading.Thread(target=self._physics_loop, name="emulator-physics", daemon=True),
                          threading.Thread(target=self._control_loop, name="emulator-control", daemon=True)]
         for t in self._threads:
             t.start()
+        if self.cfg.depth_camera:
+            from sim_hw.depth_camera import DepthCameraThread, DepthPublisher, snapshot_of
+
+            self._depth = DepthCameraThread(self.sim.model, lambda: self._on_physics_thread(
+                lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys))
+            self._depth.start()
         log.info("emulator up: scene %s, %s clock, endpoint %s", self.cfg.scene, self.cfg.clock, self.cfg.endpoint)
 
     def stop(self) -> None:
+        if getattr(self, "_depth", None) is not None:
+            self._depth.stop()  # first: a pending snapshot needs the physics loop
         self._running.clear()
         for t in self._threads:
             t.join(timeout=2.0)
@@ -490,3 +500,5 @@ class HardwareEmulator:
         self._outbox.clear()
         self._applied_seq = self._applied_stamp = self._applied_at = 0
         self._step_count = 0
+        if getattr(self, "_depth", None) is not None:
+            self._depth.set_model(self.sim.model)

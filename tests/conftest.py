@@ -6,6 +6,8 @@ from typing import Callable, Iterator
 
 import pytest
 
+import sim_hw  # noqa: F401  (picks MuJoCo's offscreen GL backend before anything imports mujoco)
+
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
 
 

@@ -1,0 +1,151 @@
+"""The depth-source interface the runtime reads, and its zenoh backend (the emulator or a robot bridge).
+
+Every source ends the same way: the latest (18, 32) float32 depth observation after the shared
+``perception.depth.DepthTransform`` and the frame's capture stamp. Decoding and the transform run
+on the source's own thread, so ``latest()`` is one locked read in the control tick. Sources keep
+only the newest frame: a frame that arrives while the previous one is still being transformed
+replaces it (counted as ``dropped``), since a late depth image is worth nothing to the policy.
+
+Freshness in ``health()`` is judged by local receipt time, so it also works when stamps are on
+another clock (a lockstep emulator stamps simulated time).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import zenoh
+
+from drivers import wire
+from drivers.zenoh_link import Keys
+from perception.depth import DepthTransform
+
+
+class DepthSourceUnavailable(RuntimeError):
+    """The source cannot run here (SDK missing, no camera); the message says what to do."""
+
+
+@dataclass
+class DepthHealth:
+    ok: bool
+    reason: str = ""
+    counters: dict[str, int] = field(default_factory=dict)
+    last_stamp_ns: int = 0  # capture stamp of the latest observation (0 before the first)
+
+
+class DepthSource(Protocol):
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def latest(self) -> tuple[int, np.ndarray] | None:
+        """(capture stamp ns, (18, 32) float32 observation) of the newest frame, or None before any."""
+
+    def health(self) -> DepthHealth: ...
+
+
+class LatestDepth:
+    """Transform-and-keep-latest core shared by the sources (thread-safe)."""
+
+    def __init__(self, transform: DepthTransform, stale_ms: float):
+        self.transform, self.stale_ms = transform, stale_ms
+        self._lock = threading.Lock()
+        self._latest: tuple[int, np.ndarray] | None = None
+        self._received_ns = 0
+        self.frames = 0
+        self.bad_frames = 0  # decoded fine but unusable (e.g. smaller than the observation)
+
+    def offer(self, stamp_ns: int, depth_m: np.ndarray) -> None:
+        try:
+            obs = np.asarray(self.transform(depth_m), dtype=np.float32)
+        except ValueError:
+            with self._lock:
+                self.bad_frames += 1
+            return
+        with self._lock:
+            self._latest = (stamp_ns, obs)
+            self._received_ns = time.monotonic_ns()
+            self.frames += 1
+
+    def latest(self) -> tuple[int, np.ndarray] | None:
+        with self._lock:
+            return self._latest
+
+    def health(self, counters: dict[str, int]) -> DepthHealth:
+        with self._lock:
+            latest, received, frames, bad = self._latest, self._received_ns, self.frames, self.bad_frames
+        counters = {"frames": frames, "bad_frames": bad, **counters}
+        if latest is None:
+            return DepthHealth(False, "no depth frame yet", counters)
+        age_ms = (time.monotonic_ns() - received) / 1e6
+        if age_ms > self.stale_ms:
+            return DepthHealth(False, f"depth stale: last frame {age_ms:.0f} ms ago", counters, latest[0])
+        return DepthHealth(True, "", counters, latest[0])
+
+
+class ZenohDepthSource:
+    """Subscribes to the DEPTH topic; strict decode and the transform run on this source's own thread."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, transform: DepthTransform = DepthTransform(),
+                 stale_ms: float = 300.0):
+        self.session, self.keys = session, keys
+        self._core = LatestDepth(transform, stale_ms)
+        self._decoder = wire.Decoder("depth", wire.MsgType.DEPTH)
+        self._cond = threading.Condition()
+        self._pending: bytes | None = None
+        self._stopping = False
+        self._dropped = 0
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="depth-source", daemon=True)
+        self._thread.start()
+        self._sub = self.session.declare_subscriber(self.keys.depth, self._on_sample)
+
+    def stop(self) -> None:
+        self._sub.undeclare()
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: copy the bytes out and hand them over, nothing else."""
+        data = sample.payload.to_bytes()
+        with self._cond:
+            if self._pending is not None:
+                self._dropped += 1
+            self._pending = data
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending is not None or self._stopping)
+                if self._stopping:
+                    return
+                data, self._pending = self._pending, None
+            out = self._decoder(data)
+            if out is not None:
+                header, msg = out
+                self._core.offer(header.stamp_ns, msg.depth_m)
+
+    def latest(self) -> tuple[int, np.ndarray] | None:
+        return self._core.latest()
+
+    def health(self) -> DepthHealth:
+        with self._cond:
+            dropped = self._dropped
+        return self._core.health({"decoded": self._decoder.accepted,
+                                  "rejected": sum(self._decoder.rejected.values()), "dropped": dropped})
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Malformed messages per reason (wire.WireError reasons)."""
+        return dict(self._decoder.rejected)
