@@ -4,6 +4,11 @@ Run from the repo root: ``python -m bench.livox`` (about 20 s). Loopback only (1
 """
 from __future__ import annotations
 
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path[0] = str(_Path(__file__).resolve().parents[1])  # bench/perception.py would shadow the package
+
 import argparse
 import socket
 import time

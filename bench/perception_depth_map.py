@@ -7,6 +7,11 @@ LiDAR-like points on stairs.
 """
 from __future__ import annotations
 
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path[0] = str(_Path(__file__).resolve().parents[1])  # bench/perception.py would shadow the package
+
 import argparse
 import time
 from typing import Callable

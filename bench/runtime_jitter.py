@@ -8,6 +8,11 @@ Run: python bench/runtime_jitter.py [--seconds 60]
 """
 from __future__ import annotations
 
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path[0] = str(_Path(__file__).resolve().parents[1])  # bench/perception.py would shadow the package
+
 import argparse
 import json
 import subprocess
@@ -47,9 +52,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--out", type=Path, default=Path("runs/bench_jitter"))
+    p.add_argument("--config", type=Path, default=None, help="runtime config JSON (e.g. with rt_priority)")
     args = p.parse_args()
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", str(args.seconds),
-                           "--out", str(args.out), "--no-status"], capture_output=True, text=True)
+                           "--out", str(args.out), "--no-status", *(["--config", str(args.config)] if args.config else [])],
+                          capture_output=True, text=True)
     if proc.returncode != 0:
         sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
     s = json.loads((args.out / "summary.json").read_text())

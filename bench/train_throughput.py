@@ -7,6 +7,11 @@ Run: python bench/train_throughput.py [--envs 512]
 """
 from __future__ import annotations
 
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path[0] = str(_Path(__file__).resolve().parents[1])  # bench/perception.py would shadow the package
+
 import argparse
 import copy
 import json

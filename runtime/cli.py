@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import signal
@@ -126,6 +127,10 @@ class Run:
         teleop = self.start_teleop(loop, link.keys)
         try:
             self.preflight(bus, imu, runner, gt)
+            # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a
+            # later full collection never walks it: GC pauses of ~100 ms otherwise stall every thread
+            gc.collect()
+            gc.freeze()
             loop.start()
             self.notifier.ready()
             self.t0 = time.monotonic()  # --duration and the trajectory clock count from arming
