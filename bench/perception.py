@@ -1,23 +1,32 @@
 """Perception bench: LiDAR odometry against emulator ground truth, elevation map against exact terrain.
 
-    python -m bench.perception [--laps 2] [--voxels 0.25] [--point-rate 200000] [--no-udp]
+    python -m bench.perception [--laps 2] [--voxels 0.3[,0.5,...]] [--point-rate 200000] [--no-udp]
 
 Odometry: the robot body is moved kinematically (qpos + mj_forward every 5 ms, constant base
-height, level soles' home pitch) along a smooth closed loop around the course's wall and post, at
-0.6 m/s after a 0.5 s stand and a 1 s speed ramp. The emulated MID-360 (``Mid360Emulator``, torso
-mount, per-point times, 2 cm range noise) ray-casts its packets; they are decoded and cut into
-10 Hz frames in-process (``FrameAssembler``, no sockets) and fed to one ``LidarOdometry`` per
-voxel size. The site's IMU (gyro, specific force, from the scripted motion, with noise and bias)
-goes through the same packets. One short segment also runs through real loopback UDP into
-``LivoxReceiver(on_frame=..., on_imu=...)`` in real time, at the emulator's default point rate.
+height, the standing pose's pitch) along a smooth closed loop around the course's wall and post,
+at 0.6 m/s after a 0.5 s stand and a 1 s speed ramp. The emulated MID-360 (``Mid360Emulator``,
+torso mount, native 200k pts/s, per-point times, 2 cm range noise) ray-casts its packets; they
+are decoded and cut into 10 Hz frames in-process (``FrameAssembler``, no sockets) and fed to one
+``LidarOdometry`` per voxel size. The sensor's IMU (gyro, specific force, from the scripted motion,
+with noise and bias) goes through the same packets. One 3 s segment also runs in real time
+through loopback UDP into ``LivoxReceiver(on_frame=..., on_imu=...)`` at the emulator's default
+point rate. Drift is the final position error over the distance walked; the loop ends where it
+started, so the maximum error along the way is printed too.
 
-Elevation: the robot stands for 1 s of scans on flat, slope_up and stairs_up scenes (on the
-feature), odometry + ``TerrainPerception``; RMSE of the height-scan heights (unknown cells
-filled as documented) against ``Scene.height_at`` at the same points.
+Elevation: on flat, slope_up and stairs_up (the robot on the feature), the height-scan heights
+(unknown cells filled as ``perception.mapping`` documents) against ``Scene.height_at`` at the
+same points: after standing 1 s with odometry poses, and after walking 2 m in and standing 1 s
+with ground-truth poses (those scenes give the odometry nothing steep to hold on to, see the
+degenerate share), which measures the map itself.
 
 Prints one line per figure and a final JSON line. Timings depend on the machine's load.
 """
 from __future__ import annotations
+
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path[0] = str(_Path(__file__).resolve().parents[1])  # run as a script, this file would shadow the package
 
 import argparse
 import json
@@ -27,6 +36,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation
 
 from drivers.kinematics import rpy_matrix, standing_base_pose
 from drivers.livox import ImuPacket, LidarFrame, LidarImuSample, LivoxReceiver, decode
@@ -110,8 +120,8 @@ class InProcessLink:
 class ScriptedScanner:
     """Moves the robot along ``path`` in a scene and runs the emulated MID-360 and its IMU on ``sender``."""
 
-    def __init__(self, scene: Scene, path: PosePath, sender, point_rate: float = NATIVE_POINT_RATE,
-                 seed: int = 0) -> None:
+    def __init__(self, scene: Scene, path: PosePath, sender: LivoxUdpSender | InProcessLink,
+                 point_rate: float = NATIVE_POINT_RATE, seed: int = 0) -> None:
         self.robot = EmulatedRobot(scene)
         self.path = path
         self.emulator = Mid360Emulator(sender, point_rate=point_rate, caster=RayCaster(seed=seed))
@@ -132,10 +142,11 @@ class ScriptedScanner:
         return (r @ w_world + self._gyro_bias + self._rng.normal(0, 0.002, 3),
                 r @ acc_world + self._acc_bias + self._rng.normal(0, 0.01, 3))
 
-    def run(self, t_end: float, t_start: float = 0.0, realtime: bool = False) -> None:
+    def run(self, t_end: float, realtime: bool = False) -> None:
+        """Sim time 0 .. t_end in 5 ms ticks; ``realtime`` paces the ticks to the wall clock."""
         m, d = self.robot.model, self.robot.data
         wall0 = time.monotonic()
-        for tick in range(round(t_start / TICK_S), round(t_end / TICK_S) + 1):
+        for tick in range(round(t_end / TICK_S) + 1):
             t = tick * TICK_S
             pose = self.path(t)
             d.qpos[:3] = pose[:3, 3]
@@ -144,7 +155,7 @@ class ScriptedScanner:
             self.emulator.emit_imu(t, *self.imu(t))
             self.emulator.step(m, d, t)
             if realtime:
-                time.sleep(max(0.0, wall0 + (t - t_start) - time.monotonic()))
+                time.sleep(max(0.0, wall0 + t - time.monotonic()))
 
 
 def _odom_T_world(path: PosePath) -> np.ndarray:
@@ -234,20 +245,21 @@ def bench_udp(seconds: float, voxel: float) -> dict:
         sender = LivoxUdpSender("127.0.0.1", receiver.point_address[1], receiver.imu_address[1])
         try:
             ScriptedScanner(build_scene("course"), path, sender, DEFAULT_POINT_RATE).run(seconds, realtime=True)
-            time.sleep(0.5)  # idle flush of the last frame
-            latest = track.odom.latest()
+            latest = track.odom.latest()  # as the runtime reads it, while the stream is live
             age_ms = None if latest is None else (time.monotonic_ns() - latest[0]) / 1e6
+            time.sleep(0.5)  # idle flush of the last frame
         finally:
             sender.close()
     counters = receiver.counters
     s = score_track(track, path)
     out = {"frames": counters["frames"], "scans": s["scans"], "err_m": s["drift_pct"] * s["distance_m"] / 100,
-           "distance_m": s["distance_m"], "pose_age_ms_after_stop": age_ms, "health_ok": track.odom.health()["ok"],
+           "distance_m": s["distance_m"], "pose_age_ms": age_ms, "health_ok": track.odom.health()["ok"],
            "late_points": counters["late_points"], "gaps": counters["gaps"],
            "callback_errors": counters["callback_errors"]}
     print(f"udp segment: {seconds:g} s real time, {out['frames']} frames -> {out['scans']} scans, "
           f"error {out['err_m'] * 100:.1f} cm after {out['distance_m']:.2f} m, health ok {out['health_ok']}, "
-          f"gaps {out['gaps']}, late points {out['late_points']}, callback errors {out['callback_errors']}")
+          f"pose age {out['pose_age_ms']:.1f} ms, gaps {out['gaps']}, late points {out['late_points']}, "
+          f"callback errors {out['callback_errors']}")
     return out
 
 
@@ -276,45 +288,80 @@ class WalkIn:
         return _pose(x, y, ground + BASE_HEIGHT, 0.0)
 
 
-def score_elevation(name: str, approach_m: float, voxel: float, point_rate: float, seconds: float = 1.0) -> dict:
-    """Height-scan heights after ``seconds`` of scans at the site, reached by walking ``approach_m``."""
+class _TruePoseMapper:
+    """Feeds TerrainPerception with frames registered by the ground truth (pose per 5 ms cast batch)."""
+
+    def __init__(self, terrain: TerrainPerception, scanner: ScriptedScanner, o_T_w: np.ndarray) -> None:
+        self.terrain, self.scanner, self.o_T_w = terrain, scanner, o_T_w
+
+    def on_frame(self, frame: LidarFrame) -> None:
+        batch = np.ceil(frame.times / TICK_S - 1e-6).astype(np.int64)  # cast at the batch's end tick
+        points = np.empty_like(frame.points)
+        for b in np.unique(batch):
+            sel = batch == b
+            o_T_l = self.o_T_w @ self.scanner.lidar_pose(b * TICK_S)
+            points[sel] = frame.points[sel] @ o_T_l[:3, :3].T + o_T_l[:3, 3]
+        t = float(frame.times.max())
+        self.terrain.on_scan(RegisteredScan(t, 0, self.o_T_w @ self.scanner.path(t),
+                                            (self.o_T_w @ self.scanner.lidar_pose(t))[:3, 3], points))
+
+
+def score_elevation(name: str, approach_m: float, voxel: float, point_rate: float, true_pose: bool,
+                    seconds: float = 1.0) -> dict:
+    """Height-scan heights after ``seconds`` of scans at the site, reached by walking ``approach_m``;
+    the scans are registered by the odometry or (``true_pose``) by the ground truth."""
     scene = build_scene(name)
     path = WalkIn(scene, ELEVATION_SITES[name], approach_m)
+    o_T_w = _odom_T_world(path)
     terrain = TerrainPerception()
-    odom = LidarOdometry(OdometryConfig(voxel_size=voxel), base_T_lidar(), on_scan=terrain.on_scan)
+    odom = LidarOdometry(OdometryConfig(voxel_size=voxel), base_T_lidar(),
+                         on_scan=None if true_pose else terrain.on_scan)
     update_ms: list[float] = []
+    degenerate: list[bool] = []
 
     def on_frame(frame: LidarFrame) -> None:
         odom.on_frame(frame)
+        degenerate.append("degenerate" in odom.health()["flags"])
+        if true_pose:
+            mapper.on_frame(frame)
         update_ms.append(terrain.health()["last_update_ms"])
 
     link = InProcessLink(on_frame, odom.on_imu)
+    scanner = ScriptedScanner(scene, path, link, point_rate)
+    mapper = _TruePoseMapper(terrain, scanner, o_T_w)  # on_frame runs only once scanning starts
     t_end = path.t_arrive + seconds
-    ScriptedScanner(scene, path, link, point_rate).run(t_end)
+    scanner.run(t_end)
     link.flush()
-    _, pos, quat = odom.pose_at(t_end)
-    yaw = float(np.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2)))
+    if true_pose:
+        base = o_T_w @ path(t_end)
+        pos, yaw = base[:3, 3], _yaw(base[:3, :3])
+    else:
+        _, pos, quat = odom.pose_at(t_end)
+        yaw = _yaw(Rotation.from_quat(np.roll(quat, -1)).as_matrix())
     _, h, unknown = terrain.heights(pos, yaw)
-    w_T_o = np.linalg.inv(_odom_T_world(path))
+    w_T_o = np.linalg.inv(o_T_w)
     xy = terrain.cfg.grid.scan_points(pos[None], np.array([yaw]))[0]
-    known = ~unknown
     world = np.column_stack([xy, h]) @ w_T_o[:3, :3].T + w_T_o[:3, 3]
     err = world[:, 2] - scene.height_at(world[:, 0], world[:, 1])
+    known = ~unknown
     return {"rmse_cm": 100 * float(np.sqrt(np.mean(err**2))),
-            "rmse_known_cm": 100 * float(np.sqrt(np.mean(err[known] ** 2))) if known.any() else None,
+            "rmse_observed_cm": 100 * float(np.sqrt(np.mean(err[known] ** 2))) if known.any() else None,
             "unknown_fraction": float(unknown.mean()), "scans": len(update_ms),
+            "odometry_degenerate_fraction": float(np.mean(degenerate)),
             "update_ms_p50": _pct(update_ms, 50), "update_ms_p99": _pct(update_ms, 99)}
 
 
 def bench_elevation(voxel: float, point_rate: float) -> dict[str, dict]:
     out = {}
     for name in ELEVATION_SITES:
-        for approach_m, label in ((0.0, "standing"), (2.0, "walked 2 m in")):
-            s = out[f"{name}/{label}"] = score_elevation(name, approach_m, voxel, point_rate)
-            known = "-" if s["rmse_known_cm"] is None else f"{s['rmse_known_cm']:.2f}"
-            print(f"elevation {name} ({label}, then 1 s): height-scan RMSE {s['rmse_cm']:.2f} cm "
-                  f"(observed cells {known} cm), unknown {100 * s['unknown_fraction']:.0f} %, "
-                  f"map update p50 {s['update_ms_p50']:.1f} ms p99 {s['update_ms_p99']:.1f} ms ({s['scans']} scans)")
+        for approach_m, true_pose, label in ((0.0, False, "standing 1 s, odometry poses"),
+                                             (2.0, True, "walked 2 m in + 1 s, true poses")):
+            s = out[f"{name}/{label}"] = score_elevation(name, approach_m, voxel, point_rate, true_pose)
+            observed = "-" if s["rmse_observed_cm"] is None else f"{s['rmse_observed_cm']:.2f}"
+            print(f"elevation {name} ({label}): height-scan RMSE {s['rmse_cm']:.2f} cm, observed cells "
+                  f"{observed} cm, unknown {100 * s['unknown_fraction']:.0f} %, map update p50 "
+                  f"{s['update_ms_p50']:.1f} ms p99 {s['update_ms_p99']:.1f} ms ({s['scans']} scans), "
+                  f"odometry degenerate {100 * s['odometry_degenerate_fraction']:.0f} % of scans")
     return out
 
 
