@@ -46,6 +46,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
+    p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth",
+                   help="pose source in --sim: the emulator's ground truth, or the full exteroception path "
+                        "(emulated MID-360 over Livox UDP -> LiDAR odometry -> elevation map; depth camera over zenoh)")
     p.add_argument("--teleop-endpoint", default=None,
                    help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
     p.add_argument("--no-status", action="store_true", help="no live status line")
@@ -111,22 +114,37 @@ class Run:
         # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
         self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
         self.teleop_session = open_session(listen=[self.teleop_endpoint])
-        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect,
-                              extra_args=["--can-port", "0"] if args.bus == "can" else None)
+        extra = ["--can-port", "0"] if args.bus == "can" else []
+        extero = None
+        if args.odometry == "lidar":
+            from runtime.exteroception import LidarExteroception
+
+            extero = LidarExteroception()
+            extra += ["--lidar-ports", *map(str, extero.ports), "--depth"]
+        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra)
         self.link = link
         bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
         gt = ZenohGroundTruthPose(link.session, link.keys)
-        for part in (bus, imu, gt):
+        self.gt = gt
+        parts = [bus, imu, gt]
+        if extero is not None:
+            from drivers.depth_source import ZenohDepthSource
+
+            extero.depth_source = ZenohDepthSource(link.session, link.keys)
+            parts.append(extero)
+        for part in parts:
             part.start()
         args.out.mkdir(parents=True, exist_ok=True)
         self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
-        loop = ControlLoop(self.cfg, bus, imu, pose=gt, policy=runner, recorder=self.recorder, on_event=self.event)
+        loop = ControlLoop(self.cfg, bus, imu, pose=extero or gt, extero=extero, policy=runner,
+                           recorder=self.recorder, on_event=self.event)
+        self.extero = extero
         self.loop = loop
         teleop = self.start_teleop(loop, link.keys)
         try:
-            self.preflight(bus, imu, runner, gt)
+            self.preflight(bus, imu, runner, extero or gt)
             # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a
             # later full collection never walks it: GC pauses of ~100 ms otherwise stall every thread
             gc.collect()
@@ -146,7 +164,7 @@ class Run:
             self.notifier.close()
             teleop.stop()
             self.teleop_session.close()
-            for part in (bus, imu, gt):
+            for part in parts:
                 part.stop()
             link.close()
 
@@ -227,7 +245,11 @@ class Run:
         while not stop.is_set():
             st = loop.state
             now = time.monotonic()
-            self.trajectory.append((now - self.t0, *st.pose))
+            truth = self.gt.latest()  # the run folder scores ground truth, whatever the runtime's pose source
+            if truth is not None:
+                from runtime.control import quat_gravity_yaw
+
+                self.trajectory.append((now - self.t0, float(truth[1][0]), float(truth[1][1]), quat_gravity_yaw(truth[2])[1]))
             if st.mode == Mode.STAND.value:
                 stand_since = stand_since or now
                 if not harness_released and now - stand_since > 0.5:
@@ -270,6 +292,28 @@ class Run:
         self.event("stop", {"reason": self.stop_reason})
         return 0 if not loop.state.fell else 1
 
+    def extero_report(self) -> dict:
+        """Odometry against ground truth and the height scan the policy would see against the scene."""
+        from sim_hw.scenes import build_scene  # sim-only scoring
+
+        out = {"health": self.extero.health()}
+        odo, truth = self.extero.latest(), self.gt.latest()
+        if odo is not None and truth is not None:
+            out["odometry_error_m"] = round(float(np.linalg.norm(odo[1][:2] - truth[1][:2])), 4)
+            from runtime.control import quat_gravity_yaw
+
+            yaw = quat_gravity_yaw(truth[2])[1]
+            scan = self.extero.height_scan(odo[1], quat_gravity_yaw(odo[2])[1])  # in the odometry frame
+            if scan is not None:
+                from perception.height_scan import HeightScanGrid
+
+                grid = HeightScanGrid()
+                scene = build_scene(self.args.scene, seed=self.args.seed)
+                true_h = grid.sample(scene.height_at, truth[1][None], np.array([yaw]))[0]
+                enc_true = grid.encode(np.array([truth[1][2]]), true_h[None])[0]
+                out["height_scan_rmse_m"] = round(float(np.sqrt(np.mean((scan[1] - enc_true) ** 2))) / grid.scale, 4)
+        return out
+
     def status_line(self, loop: ControlLoop) -> str:
         st, s = loop.state, loop.stats
         late = s.lateness_ms(last=250)
@@ -290,7 +334,8 @@ class Run:
                    "min_obstacle_distance_m": None, "stop_reason": self.stop_reason, "faults": st.faults,
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
                    "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
-                   "recorder": self.recorder.stats, "config": config_dict(self.cfg)}
+                   "recorder": self.recorder.stats, "config": config_dict(self.cfg),
+                   "exteroception": None if self.extero is None else self.extero_report()}
         if self.args.sim and len(traj):
             from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene
 

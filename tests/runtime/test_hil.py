@@ -164,3 +164,19 @@ def test_sd_notify_sequence_from_guidewalk_run(tmp_path):
     assert kinds[0] == "READY" and kinds[-1] == "STOPPING"
     assert "STATUS" in kinds and "WATCHDOG" in kinds
     assert kinds.index("WATCHDOG") > kinds.index("READY")
+
+
+def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path):
+    """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--odometry", "lidar",
+                           "--duration", "8", "--out", str(out), "--no-status"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    ext = s["exteroception"]
+    assert s["fell"] is False and not s["faults"]
+    assert ext["health"]["terrain"]["scans"] > 40  # ~10 Hz frames for ~8 s
+    assert ext["odometry_error_m"] < 0.15
+    assert ext["height_scan_rmse_m"] < 0.03  # the issue's bound on flat ground
+    assert ext["health"]["depth"]["counters"]["decoded"] > 100  # ~30 Hz depth over zenoh
