@@ -8,7 +8,9 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from typing import Any
 
@@ -85,8 +87,11 @@ def _follow(session: zenoh.Session, keys: Keys, timeout_s: float) -> int:
     sub = session.declare_subscriber(keys.status, zenoh.handlers.FifoChannel(16))
     decoder = wire.Decoder("teleop status", wire.MsgType.STATUS)
     start, last, stale_said = time.monotonic(), None, False
+    # Ctrl-C sets a flag the loop checks, rather than raising wherever it lands (inside zenoh's calls)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        while True:
+        while not stop.is_set():
             sample = sub.try_recv()
             out = decoder(sample.payload.to_bytes()) if sample is not None else None
             now = time.monotonic()
@@ -100,10 +105,10 @@ def _follow(session: zenoh.Session, keys: Keys, timeout_s: float) -> int:
             if last is not None and now - last > 1.0 and not stale_said:
                 print(f"(no status update for {now - last:.1f} s)", flush=True)
                 stale_said = True
-            time.sleep(0.02)
-    except KeyboardInterrupt:
+            stop.wait(0.02)
         return EXIT_ACCEPTED
     finally:
+        signal.signal(signal.SIGINT, previous)
         sub.undeclare()
 
 
