@@ -48,7 +48,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth",
                    help="pose source in --sim: the emulator's ground truth, or the full exteroception path "
-                        "(emulated MID-360 over Livox UDP -> LiDAR odometry -> elevation map; depth camera over zenoh)")
+                        "(emulated MID-360 over Livox UDP -> LiDAR odometry -> elevation map; depth camera over zenoh). "
+                        "Experimental: perception runs in the runtime process and its GIL-bound work raises tick jitter")
     p.add_argument("--teleop-endpoint", default=None,
                    help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
     p.add_argument("--no-status", action="store_true", help="no live status line")

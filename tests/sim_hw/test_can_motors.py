@@ -317,7 +317,10 @@ def test_persistent_fault_fails_recovery(rig: Rig) -> None:
     wait_for(lambda: not rig.bus.health().ok)
     rig.bus.request_recovery()
     wait_for(lambda: "bring-up failed" in rig.bus.health().reason)
-    assert "enable refused: 0x0B encoder fault" in rig.bus.health().reason
+    h = rig.bus.health()
+    # normally "enable refused: 0x0B encoder fault"; on a loaded box the refusing reply may miss its window
+    assert "enable refused: 0x0B encoder fault" in h.reason or "no reply to enable" in h.reason, h.reason
+    assert h.faulted_joints == (ROBOT.joint_names.index("zhead_2_joint"),)
 
 
 def test_silent_motor_is_detected(rig: Rig) -> None:
