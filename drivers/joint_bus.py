@@ -80,7 +80,8 @@ class JointBus(Protocol):
     def latest(self) -> JointState | None:
         """The newest full-robot state view this bus has (its own joints filled), or None before any."""
 
-    def health(self) -> BusHealth: ...
+    def health(self, stats: bool = True) -> BusHealth:
+        """ok/reason/faults; ``stats=False`` skips costly statistics (the 50 Hz tick only needs the verdict)."""
 
 
 class CompositeJointBus:
@@ -120,10 +121,10 @@ class CompositeJointBus:
             q[i], qd[i], tau[i] = st.q[i], st.qd[i], st.tau[i]
         return JointState(q, qd, tau, min(st.stamp_ns for _, st in parts), max(st.received_ns for _, st in parts))
 
-    def health(self) -> BusHealth:
+    def health(self, stats: bool = True) -> BusHealth:
         counters: dict[str, int] = {}
         for b in self.buses:
-            h = b.health()
+            h = b.health(stats)
             counters.update({f"{type(b).__name__}.{k}": v for k, v in h.counters.items() if isinstance(v, int)})
             if not h.ok:
                 return BusHealth(False, f"{type(b).__name__}: {h.reason}", counters, h.faulted_joints)

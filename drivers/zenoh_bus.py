@@ -71,7 +71,7 @@ class ZenohJointBus:
         with self._lock:
             return self._latest
 
-    def health(self) -> BusHealth:
+    def health(self, stats: bool = True) -> BusHealth:  # counters are cheap here: ``stats`` changes nothing
         with self._lock:
             damping = self.damping_reported
         rejected = sum(self._decoder.rejected.values())

@@ -226,7 +226,7 @@ class ControlLoop:
         if sm.mode not in (Mode.DAMP, Mode.PASSIVE):
             # a bus fault (motor error, bus-off, silence) damps once it persists for the joint-state max age:
             # single lost replies are the bus manager's business, a motor that stays faulted is ours
-            health = self.bus.health()
+            health = self.bus.health(stats=False)
             if health.ok:
                 self._bus_unhealthy_since = None
             else:

@@ -453,7 +453,8 @@ class CanJointBus:
                 received.append(ch.state_ns[1])
         return JointState(q=q, qd=qd, tau=tau, stamp_ns=min(stamps), received_ns=max(received), fault=fault)
 
-    def health(self) -> BusHealth:
+    def health(self, stats: bool = True) -> BusHealth:
+        """``stats=False`` leaves out the latency percentiles (~1 ms to compute), for per-tick checks."""
         reasons: list[str] = []
         faulted: set[int] = set()
         if not self._running:
@@ -476,7 +477,7 @@ class CanJointBus:
                     if what:
                         faulted.add(lk.spec.joint_index)
                         reasons.append(f"{name} 0x{mid:02X} {lk.spec.joint_name}: {what}")
-        return BusHealth(ok=not reasons, reason="; ".join(reasons), counters=self.counters(),
+        return BusHealth(ok=not reasons, reason="; ".join(reasons), counters=self.counters(stats),
                          faulted_joints=tuple(sorted(faulted)))
 
     # --- beyond the protocol -------------------------------------------------------------------
@@ -491,13 +492,15 @@ class CanJointBus:
             return f"coming up ({lk.phase.value})"
         return ""
 
-    def counters(self) -> dict[str, int]:
-        """Counters summed over channels, plus latency p50/p99 in µs (request -> its reply, and full cycle)."""
+    def counters(self, stats: bool = True) -> dict[str, int]:
+        """Counters summed over channels, plus (``stats``) latency p50/p99 in µs (request -> reply, full cycle)."""
         out = dict.fromkeys(COUNTERS, 0)
         for ch in self._channels:
             with ch.lock:
                 for k in COUNTERS:
                     out[k] += ch.counters[k]
+        if not stats:
+            return out
         lat, cyc = self.latency_us(), self.cycle_latency_us()
         out.update(latency_p50_us=_us(lat[0]), latency_p99_us=_us(lat[1]),
                    cycle_p50_us=_us(cyc[0]), cycle_p99_us=_us(cyc[1]))

@@ -101,7 +101,7 @@ class _SlowBus:
     def latest(self) -> JointState:
         return JointState(R.default_q.copy(), Z.copy(), Z.copy(), time.monotonic_ns())
 
-    def health(self) -> BusHealth:
+    def health(self, stats: bool = True) -> BusHealth:
         return BusHealth(True)
 
 
