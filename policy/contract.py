@@ -16,7 +16,7 @@ checks against the robot description.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,7 @@ from perception.height_scan import HeightScanGrid
 
 CONTRACT_VERSION = 1
 NUM_POLICY_JOINTS = 26
+_OWN_FIELDS = frozenset({"kp", "kd"})  # per-policy fields, bounded by check_robot instead of compared
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,11 @@ class PolicyContract:
         return cls(**d)
 
     def differences(self, other: "PolicyContract") -> list[str]:
-        """Human-readable list of every field that differs (empty when equal)."""
+        """Human-readable list of every field that differs (empty when equal). The PD gains are not
+        compared: they are the policy's own (trained with them) and ``check_robot`` bounds them."""
         a, b = json.loads(self.to_json()), json.loads(other.to_json())
         return [f"{k}: expected {a.get(k)!r}, file has {b.get(k)!r}" for k in sorted(set(a) | set(b))
-                if a.get(k) != b.get(k)]
+                if k not in _OWN_FIELDS and a.get(k) != b.get(k)]
 
     def check_robot(self, robot: RobotDescription = ROBOT) -> list[str]:
         """Mismatches between this contract and the robot description (joint order, count, defaults, gains)."""
@@ -112,12 +114,25 @@ class PolicyContract:
             else:
                 bad = [f"{i}: {a} != {b}" for i, (a, b) in enumerate(zip(self.joint_names, names)) if a != b]
                 problems.append("joint order differs at " + ", ".join(bad[:5]))
-        for name, mine, theirs in (("default_q", self.default_q, robot.default_q[:NUM_POLICY_JOINTS]),
-                                   ("kp", self.kp, robot.kp[:NUM_POLICY_JOINTS]),
-                                   ("kd", self.kd, robot.kd[:NUM_POLICY_JOINTS])):
-            if len(mine) != len(theirs) or not np.allclose(mine, theirs, atol=1e-9):
-                problems.append(f"{name} differs from the robot description")
+        mine, theirs = self.default_q, robot.default_q[:NUM_POLICY_JOINTS]
+        if len(mine) != len(theirs) or not np.allclose(mine, theirs, atol=1e-9):
+            problems.append("default_q differs from the robot description")
+        for name, gains, lo, hi in (("kp", self.kp, robot.kp, robot.hold_kp), ("kd", self.kd, robot.kd, robot.hold_kd)):
+            lo, hi = np.minimum(lo, hi)[:NUM_POLICY_JOINTS], np.maximum(lo, hi)[:NUM_POLICY_JOINTS]
+            g = np.asarray(gains, dtype=np.float64)
+            if len(g) != len(lo):
+                problems.append(f"{name}: contract has {len(g)} gains, robot has {len(lo)} policy joints")
+                continue
+            bad = np.nonzero((g < lo - 1e-9) | (g > hi + 1e-9))[0]
+            if len(bad):
+                problems.append(f"{name} outside the robot's [policy, hold] gain range at "
+                                + ", ".join(f"{self.joint_names[i]}={g[i]:g}" for i in bad[:5]))
         return problems
+
+    def with_gains(self, kp: np.ndarray, kd: np.ndarray) -> "PolicyContract":
+        """This contract with the PD gains a policy was trained with (they travel with the policy)."""
+        return replace(self, kp=tuple(float(x) for x in kp[:NUM_POLICY_JOINTS]),
+                       kd=tuple(float(x) for x in kd[:NUM_POLICY_JOINTS]))
 
     def targets(self, action: np.ndarray) -> np.ndarray:
         """Joint targets (policy joints) for an action."""

@@ -12,7 +12,7 @@ from torch import nn
 from policy.contract import DEFAULT_CONTRACT, PolicyContract
 
 
-def _conv_encoder(in_hw: tuple[int, int], channels: tuple[int, ...], out_dim: int) -> nn.Sequential:
+def conv_encoder(in_hw: tuple[int, int], channels: tuple[int, ...], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     c_in = 1
     for c in channels:
@@ -25,13 +25,28 @@ def _conv_encoder(in_hw: tuple[int, int], channels: tuple[int, ...], out_dim: in
     return nn.Sequential(*layers)
 
 
+HIDDEN = (512, 256, 128)
+SCAN_FEATURES = 64
+DEPTH_FEATURES = 64
+
+
+def scan_encoder(contract: PolicyContract) -> nn.Sequential:
+    return conv_encoder(contract.height_scan_shape[1:], (16, 32), SCAN_FEATURES)
+
+
+def depth_encoder(contract: PolicyContract) -> nn.Sequential:
+    return conv_encoder(contract.depth_shape[1:], (16, 32, 32), DEPTH_FEATURES)
+
+
 class StudentNet(nn.Module):
-    def __init__(self, contract: PolicyContract = DEFAULT_CONTRACT, hidden: tuple[int, ...] = (512, 256, 128),
-                 scan_features: int = 64, depth_features: int = 64):
+    """Parameter names (``scan_encoder``, ``depth_encoder``, ``mlp.<i>``) are shared with Stage 2's
+    ``training.finetune.StudentActor``, so weights move between the two by ``load_state_dict``."""
+
+    def __init__(self, contract: PolicyContract = DEFAULT_CONTRACT, hidden: tuple[int, ...] = HIDDEN):
         super().__init__()
-        self.scan_encoder = _conv_encoder(contract.height_scan_shape[1:], (16, 32), scan_features)
-        self.depth_encoder = _conv_encoder(contract.depth_shape[1:], (16, 32, 32), depth_features)
-        dims = [contract.proprio_size + scan_features + depth_features, *hidden]
+        self.scan_encoder = scan_encoder(contract)
+        self.depth_encoder = depth_encoder(contract)
+        dims = [contract.proprio_size + SCAN_FEATURES + DEPTH_FEATURES, *hidden]
         mlp: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
             mlp += [nn.Linear(a, b), nn.ELU()]

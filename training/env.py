@@ -87,6 +87,12 @@ class EnvConfig:
     gain_blend_start: float = 1.0
     gain_blend_step: float = 0.05
     gain_blend_fall_rate: float = 0.15  # lower the blend when fewer episodes than this end in a fall
+    gain_blend_window: int = 256  # episode ends per fall-rate check of the gain curriculum
+    # Residual teacher: leg targets = planned reference gait at (phase, command) + scale * action, so
+    # stepping forward is the zero-action behaviour and PPO learns balance corrections around it
+    # (training.md 9: from-scratch PPO on a CPU budget stands still). The reference is in the
+    # teacher's action only; ``full_actions`` turns it into the contract's default-relative action.
+    residual_reference: bool = False
 
     @property
     def policy_dt(self) -> float:
@@ -138,6 +144,8 @@ def _scan_term(grid: HeightScanGrid) -> ObsTerm:
 
 class KuavoLocoEnv(VecEnv):
     """Locomotion-teacher environment: velocity commands on the terrain curriculum."""
+
+    reward_terms = REWARD_TERMS
 
     def __init__(self, cfg: EnvConfig, device: str = "cpu"):
         self.cfg = cfg
@@ -318,7 +326,7 @@ class KuavoLocoEnv(VecEnv):
         self.last_actions[:] = self.actions
         self.actions[:] = a
         new_targets = self.targets.copy()
-        new_targets[:, :NUM_ACTIONS] = np.clip(self.default_q + cfg.action_scale * a, self.lower, self.upper)
+        new_targets[:, :NUM_ACTIONS] = np.clip(self.action_origin() + cfg.action_scale * a, self.lower, self.upper)
         control = np.repeat(new_targets[:, None, :], cfg.decimation, axis=1)
         late = np.arange(cfg.decimation)[None, :] < self.latency[:, None]  # old targets during the latency
         control[late] = np.repeat(self.targets[:, None, :], cfg.decimation, axis=1)[late]
@@ -333,7 +341,7 @@ class KuavoLocoEnv(VecEnv):
         self.episode_length_buf += 1
         rewards, terminated = self._rewards()
         self._terminated = terminated
-        time_out = self.episode_length_buf.numpy() >= self.max_episode_length
+        time_out = self.episode_length_buf.numpy() >= self.episode_limit()
         dones = terminated | time_out
         self.cmd_timer -= cfg.policy_dt
         self._resample_commands(np.nonzero(self.cmd_timer <= 0)[0])
@@ -345,6 +353,23 @@ class KuavoLocoEnv(VecEnv):
             self._refresh_views(done_ids)
         self.obs = self._observations()
         return self.obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
+
+    def episode_limit(self) -> np.ndarray | int:
+        """Policy steps after which each env times out."""
+        return self.max_episode_length
+
+    def action_origin(self) -> np.ndarray:
+        """Joint targets of a zero action (N, 26): the default pose, or the reference gait's legs."""
+        if not self.cfg.residual_reference:
+            return np.broadcast_to(self.default_q, (self.num_envs, NUM_ACTIONS))
+        ref = self.ref.joint_targets(self.phase, self.commands[:, 0], self.commands[:, 1])
+        origin = np.tile(self.default_q, (self.num_envs, 1))
+        origin[:, LEGS] = ref[:, LEGS]
+        return origin
+
+    def full_actions(self, actions: np.ndarray) -> np.ndarray:
+        """The contract's action (target = default + scale * action) for this step's teacher ``actions``."""
+        return (self.action_origin() - self.default_q) / self.cfg.action_scale + actions
 
     def _apply_pushes(self) -> None:
         self.push_timer -= self.cfg.policy_dt
@@ -436,10 +461,11 @@ class KuavoLocoEnv(VecEnv):
         terminated = (height < 0.5) | (self.gravity[:, 2] > -0.5)
         shaping = np.zeros(self.num_envs)
         events = np.zeros(self.num_envs)
+        terminated = self._terminations(terminated)
         for name, weight in cfg.rewards.weights.items():
             if weight == 0.0:
                 continue
-            value = REWARD_TERMS[name](self, terminated)
+            value = self.reward_terms[name](self, terminated)
             if name in cfg.rewards.unscaled:
                 scaled = weight * value
                 events += scaled
@@ -447,7 +473,13 @@ class KuavoLocoEnv(VecEnv):
                 scaled = weight * value * cfg.policy_dt
                 shaping += scaled
             self.episode_sums[name] += scaled
-        return np.maximum(shaping, 0.0) + events, terminated
+        if cfg.rewards.only_positive:
+            shaping = np.maximum(shaping, 0.0)
+        return shaping + events, terminated
+
+    def _terminations(self, fallen: np.ndarray) -> np.ndarray:
+        """Undesired terminations: falls here; subclasses add their own (collisions)."""
+        return fallen
 
     def _episode_log(self, done_ids: np.ndarray) -> dict[str, float]:
         log = {}
@@ -475,7 +507,7 @@ class KuavoLocoEnv(VecEnv):
         lvl = self.level[done_ids] + up.astype(int) - (down & ~up).astype(int)
         self.level[done_ids] = np.clip(lvl, 0, cfg.terrain.levels - 1)
         self._fall_history.extend(self._terminated[done_ids].tolist())
-        if len(self._fall_history) >= 2 * self.num_envs:
+        if len(self._fall_history) >= cfg.gain_blend_window:
             if np.mean(self._fall_history) < cfg.gain_blend_fall_rate and self.gain_blend > 0:
                 self.set_gain_blend(self.gain_blend - cfg.gain_blend_step)
             self._fall_history.clear()

@@ -113,8 +113,10 @@ class RewardConfig:
         "termination": -20.0,
     })
     unscaled: frozenset[str] = frozenset({"termination"})
+    # legged_gym's only_positive_rewards: the per-step sum of the shaping terms is clipped at zero
+    only_positive: bool = True
 
-    def validate(self) -> None:
-        unknown = set(self.weights) - set(REWARD_TERMS)
+    def validate(self, terms: dict[str, Callable] = REWARD_TERMS) -> None:
+        unknown = set(self.weights) - set(terms)
         if unknown:
-            raise ValueError(f"unknown reward terms {sorted(unknown)}; known: {sorted(REWARD_TERMS)}")
+            raise ValueError(f"unknown reward terms {sorted(unknown)}; known: {sorted(terms)}")

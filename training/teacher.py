@@ -24,15 +24,15 @@ from training.terrain import TerrainConfig
 
 PRESETS: dict[str, dict] = {
     "smoke": {
-        "env": dict(num_envs=16, episode_s=2.0, terrain=TerrainConfig(levels=2), amp=True),
+        "env": dict(num_envs=16, episode_s=2.0, terrain=TerrainConfig(levels=2), amp=True, residual_reference=True),
         "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
     },
     "cpu": {
-        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True),
+        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True, residual_reference=True),
         "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
     },
     "paper": {
-        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10), amp=True),
+        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10), amp=True, residual_reference=True),
         "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
     },
 }
@@ -114,7 +114,8 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         bar.update(n)
         bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f}")
         atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
-                                   "levels": env.level.tolist(), "gain_blend": env.gain_blend, "wall_s": time.time() - t0})
+                                   "levels": env.level.tolist(), "gain_blend": env.gain_blend, "wall_s": time.time() - t0,
+                                   "residual_reference": env.cfg.residual_reference})
     bar.close()
     env.close()
     return ckpt

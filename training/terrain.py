@@ -14,6 +14,7 @@ import numpy as np
 from sim_hw.scenes import Box, Cylinder, HeightGrid, Scene, build_scene
 
 TERRAIN_TYPES = ("flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam")
+NAV_TERRAIN_TYPES = ("obstacles", *TERRAIN_TYPES)  # the navigation task adds clutter to the terrains
 
 
 @dataclass(frozen=True)
@@ -25,9 +26,9 @@ class TerrainConfig:
     grid_resolution: float = 0.02  # height lookup grid for training (exact scene heights, sampled)
 
     def validate(self) -> None:
-        unknown = set(self.types) - set(TERRAIN_TYPES)
+        unknown = set(self.types) - set(NAV_TERRAIN_TYPES)
         if unknown:
-            raise ValueError(f"unknown terrain types {sorted(unknown)}; choose from {TERRAIN_TYPES}")
+            raise ValueError(f"unknown terrain types {sorted(unknown)}; choose from {NAV_TERRAIN_TYPES}")
         if not (1 <= self.levels <= 20) or self.tile_length < 6.0 or self.tile_width < 2.0:
             raise ValueError("levels in [1, 20], tile_length >= 6 m, tile_width >= 2 m")
 
@@ -40,6 +41,10 @@ def level_params(kind: str, level: int, levels: int, tile_width: float) -> dict:
         return dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
     if kind in ("slope_up", "slope_down"):
         return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
+    if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level
+        half = tile_width / 2 - 0.3
+        n = 1 + round(3 * d)
+        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.7, seed=level)
     if kind == "beam":
         return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
     return {}

@@ -95,3 +95,15 @@ def test_assemble_layout_scales_and_clips():
     assert p[1, 9 + 3] == pytest.approx(0.2) and p[0, 9 + 3] == 0.0
     assert p[0, -1] == pytest.approx(0.5)
     assert obs["height_scan"].shape == (b, 1, 17, 11) and obs["depth"].shape == (b, 1, 18, 32)
+
+
+def test_trained_gains_travel_with_the_policy_within_the_robot_range(tmp_path):
+    from drivers.robot import ROBOT
+
+    blended = DEFAULT_CONTRACT.with_gains(0.5 * (ROBOT.kp + ROBOT.hold_kp), 0.5 * (ROBOT.kd + ROBOT.hold_kd))
+    pol = load_policy(export_policy(StudentNet(blended), tmp_path / "ok.pt", blended))
+    assert np.allclose(pol.contract.kp, 0.5 * (ROBOT.kp + ROBOT.hold_kp)[:26])
+    too_stiff = DEFAULT_CONTRACT.with_gains(ROBOT.hold_kp * 1.5, ROBOT.kd)
+    with pytest.raises(ContractError) as e:
+        load_policy(export_policy(StudentNet(too_stiff), tmp_path / "bad.pt", too_stiff))
+    assert any("kp outside the robot's [policy, hold] gain range at leg_l1_joint" in p for p in e.value.problems)

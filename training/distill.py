@@ -1,0 +1,160 @@
+"""Stage 1: DAgger distillation of the composite teacher into the student (paper 3.4).
+
+Each round the student acts in the navigation env (the teacher acts in the first ``teacher_rounds``
+rounds, DAgger's beta = 1 start), the composite teacher labels every visited state
+(``teacher_action``), the labelled tuples join an aggregated dataset, and the student is trained
+with MSE on actions over that dataset.
+
+Why not rsl_rl's ``Distillation``: it fits the student on the latest rollout only (no aggregation)
+and its models take 1-D groups or its own CNN encoders, while ours is the contract's ``StudentNet``
+that the exporter scripts. What is added here is the aggregation: ``AggregatedDataset`` is a
+fixed-capacity reservoir, so memory stays bounded and the data kept is a uniform sample over every
+state visited in every round (older rounds are not discarded wholesale, as a FIFO would).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from policy.networks import StudentNet
+
+STUDENT_GROUPS = ("proprio", "height_scan", "depth")
+
+
+@dataclass
+class DAggerConfig:
+    rounds: int = 200
+    steps_per_round: int = 24  # per env
+    teacher_rounds: int = 1
+    epochs: int = 1
+    batch_size: int = 2048
+    learning_rate: float = 5e-4
+    buffer_capacity: int = 100_000  # samples (about 3.5 kB each)
+    seed: int = 0
+
+
+class AggregatedDataset:
+    """Reservoir of (student observation, teacher action) pairs with a fixed capacity."""
+
+    def __init__(self, capacity: int, shapes: dict[str, tuple[int, ...]], seed: int = 0):
+        self.capacity = capacity
+        self.data = {k: torch.zeros((capacity, *s)) for k, s in shapes.items()}
+        self.size = 0
+        self.seen = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, batch: dict[str, torch.Tensor]) -> None:
+        n = next(iter(batch.values())).shape[0]
+        idx = self.seen + np.arange(n)
+        free = idx < self.capacity
+        slots = np.where(free, idx, self.rng.integers(0, idx + 1))  # reservoir: keep with p = capacity / seen
+        keep = slots < self.capacity
+        for k, v in batch.items():
+            self.data[k][torch.as_tensor(slots[keep])] = v[torch.as_tensor(keep)].float()
+        self.seen += n
+        self.size = min(self.capacity, self.seen)
+
+    def batches(self, batch_size: int, epochs: int):
+        for _ in range(epochs):
+            order = torch.as_tensor(self.rng.permutation(self.size))
+            for i in range(0, self.size, batch_size):
+                sel = order[i:i + batch_size]
+                yield {k: v[sel] for k, v in self.data.items()}
+
+
+def student_forward(student: torch.nn.Module, obs) -> torch.Tensor:
+    return student(*(obs[k] for k in STUDENT_GROUPS))
+
+
+class DAgger:
+    """One student, one env with an attached teacher; ``round()`` collects, aggregates and fits."""
+
+    def __init__(self, env, student: StudentNet, cfg: DAggerConfig = DAggerConfig()):
+        if env.teacher is None:
+            raise ValueError("DAgger needs the env's composite teacher (env.teacher) to label states")
+        self.env, self.student, self.cfg = env, student, cfg
+        self.optimizer = torch.optim.Adam(student.parameters(), lr=cfg.learning_rate)
+        obs = env.get_observations()
+        shapes = {k: tuple(obs[k].shape[1:]) for k in (*STUDENT_GROUPS, "teacher_action")}
+        self.dataset = AggregatedDataset(cfg.buffer_capacity, shapes, cfg.seed)
+        self.round_index = 0
+        self.update_times: list[float] = []
+
+    def round(self) -> dict[str, float]:
+        env, cfg = self.env, self.cfg
+        teacher_acts = self.round_index < cfg.teacher_rounds
+        obs = env.get_observations()
+        stats = {"success": [], "collision": []}
+        self.student.eval()
+        for _ in range(cfg.steps_per_round):
+            self.dataset.add({k: obs[k] for k in (*STUDENT_GROUPS, "teacher_action")})
+            with torch.inference_mode():
+                action = obs["teacher_action"] if teacher_acts else student_forward(self.student, obs)
+            obs, _, _, extras = env.step(action)
+            log = extras.get("log", {})
+            for k, key in (("success", "Nav/success"), ("collision", "Nav/collision")):
+                if key in log:
+                    stats[k].append(log[key])
+        loss = self._fit()
+        self.round_index += 1
+        return {"loss": loss, "teacher_acts": float(teacher_acts), "dataset": float(self.dataset.size),
+                **{k: float(np.mean(v)) if v else float("nan") for k, v in stats.items()}}
+
+    def _fit(self) -> float:
+        self.student.train()
+        losses = []
+        t0 = time.perf_counter()
+        n = 0
+        for batch in self.dataset.batches(self.cfg.batch_size, self.cfg.epochs):
+            pred = student_forward(self.student, batch)
+            loss = torch.nn.functional.mse_loss(pred, batch["teacher_action"])
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+            n += 1
+        self.update_times.append((time.perf_counter() - t0) / max(1, n))
+        return float(np.mean(losses)) if losses else float("nan")
+
+    def state_dict(self) -> dict:
+        return {"student": self.student.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "round": self.round_index, "config": asdict(self.cfg)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.student.load_state_dict(state["student"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.round_index = int(state["round"])
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def run_dagger(dagger: DAgger, out: Path, rounds: int, checkpoint_every: int = 5) -> Path:
+    """Run until ``rounds`` total rounds, checkpointing atomically (the dataset restarts on resume)."""
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "stage1.pt"
+    history = []
+    bar = tqdm(total=rounds, initial=min(dagger.round_index, rounds), desc="stage1[dagger]", unit="round")
+    while dagger.round_index < rounds:
+        stats = dagger.round()
+        history.append({"round": dagger.round_index, **stats})
+        bar.update(1)
+        bar.set_postfix_str(f"loss {stats['loss']:.4f} success {stats['success']:.2f} data {int(stats['dataset'])}")
+        if dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds:
+            atomic_torch_save(dagger.state_dict(), ckpt)
+            with open(out / "stage1_log.jsonl", "a") as f:
+                for h in history:
+                    f.write(json.dumps(h) + "\n")
+            history.clear()
+    bar.close()
+    return ckpt

@@ -1,0 +1,87 @@
+"""Stage 2: PPO + lambda * BC fine-tuning of the student (paper 3.4, L = L_PPO + lambda L_BC, lambda = 0.2).
+
+``PPOBC`` is rsl_rl's PPO with one extra loss term. It uses PPO's auxiliary-loss hook (the one its
+``Symmetry`` extension uses): the hook runs after PPO's own actor forward pass on each minibatch, so
+the BC term reads that pass's action means and costs no extra forward. The labels are the composite
+teacher's actions, stored with the rollout as the ``teacher_action`` observation group.
+
+``StudentActor`` is the contract's student as an rsl_rl model: the same encoders and MLP (same
+parameter names as ``policy.networks.StudentNet``) plus a Gaussian head; the critic is an MLP over
+the privileged ``critic`` group.
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+from rsl_rl.algorithms import PPO
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+
+from policy.contract import DEFAULT_CONTRACT
+from policy.networks import DEPTH_FEATURES, HIDDEN, SCAN_FEATURES, StudentNet, depth_encoder, scan_encoder
+
+
+class StudentActor(MLPModel):
+    """``proprio`` through rsl_rl's MLP path; ``height_scan`` and ``depth`` through the student's CNNs."""
+
+    def __init__(self, obs: TensorDict, obs_groups: dict, obs_set: str, output_dim: int, **kwargs) -> None:
+        kwargs.setdefault("hidden_dims", HIDDEN)
+        super().__init__(obs, obs_groups, obs_set, output_dim, **kwargs)
+        self.scan_encoder = scan_encoder(DEFAULT_CONTRACT)
+        self.depth_encoder = depth_encoder(DEFAULT_CONTRACT)
+
+    def _get_latent_dim(self) -> int:
+        return self.obs_dim + SCAN_FEATURES + DEPTH_FEATURES
+
+    def get_latent(self, obs: TensorDict, masks=None, hidden_state=None) -> torch.Tensor:
+        proprio = self.obs_normalizer(torch.cat([obs[g] for g in self.obs_groups], dim=-1))
+        return torch.cat([proprio, self.scan_encoder(obs["height_scan"]), self.depth_encoder(obs["depth"])], dim=-1)
+
+    def load_student(self, student: StudentNet) -> None:
+        missing, unexpected = self.load_state_dict(student.state_dict(), strict=False)
+        if unexpected or any(k.startswith(("scan_encoder", "depth_encoder", "mlp")) for k in missing):
+            raise ValueError(f"student weights do not fit the actor: missing {missing}, unexpected {unexpected}")
+
+    def student_net(self) -> StudentNet:
+        """The deterministic student (action mean) as the exportable ``StudentNet``."""
+        net = StudentNet()
+        state = {k: v for k, v in self.state_dict().items() if k.startswith(("scan_encoder", "depth_encoder", "mlp"))}
+        net.load_state_dict(state)
+        return net
+
+
+class BehaviourCloning:
+    """The BC term in PPO's auxiliary-loss slot: MSE between the actor's action means and the teacher's."""
+
+    use_data_augmentation = False
+    use_mirror_loss = True
+
+    def __init__(self, coef: float):
+        self.mirror_loss_coeff = coef
+
+    def augment_batch(self, batch, original_batch_size: int) -> None:
+        pass
+
+    def compute_loss(self, actor: MLPModel, batch, original_batch_size: int) -> torch.Tensor:
+        mean = actor.output_mean[:original_batch_size]
+        return torch.nn.functional.mse_loss(mean, batch.observations["teacher_action"][:original_batch_size])
+
+
+class PPOBC(PPO):
+    """PPO + bc_coef * BC. ``bc_coef = 0`` is the "w/o loco. teacher" ablation (RL objective only)."""
+
+    def __init__(self, actor, critic, storage, bc_coef: float = 0.2, **kwargs) -> None:
+        kwargs.pop("symmetry_cfg", None)
+        super().__init__(actor, critic, storage, **kwargs)
+        self.bc_coef = bc_coef
+        self.symmetry = BehaviourCloning(bc_coef) if bc_coef > 0 else None
+        self.update_times: list[float] = []
+
+    def update(self) -> dict[str, float]:
+        t0 = time.perf_counter()
+        losses = super().update()
+        self.update_times.append(time.perf_counter() - t0)
+        if "symmetry" in losses:
+            losses["bc"] = losses.pop("symmetry")
+        return losses

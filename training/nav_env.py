@@ -1,0 +1,276 @@
+"""The navigation environment of Training II: reach a goal pose across terrain and clutter.
+
+Each env spawns at a terrain tile's start (obstacle fields included) with a goal pose 4.5-6.5 m ahead
+and a time budget. Every ``guidance_every`` steps the batched DWA (``training.dwa``) turns the
+pose, goal and nearby obstacle circles into (v, omega), which become the locomotion teacher's
+velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). The env then carries, per step:
+- ``policy``: the locomotion teacher's privileged observation (``KuavoLocoEnv``);
+- ``proprio``, ``height_scan``, ``depth``: the student's observation, built by the contract's one
+  ``assemble`` from a noisy height scan and a ray-cast depth image with the shared noise model and
+  depth transform;
+- ``critic``: the teacher observation plus pose command and time left (privileged critic, Stage 2);
+- ``teacher_action``: the composite teacher's label for this state in the contract's action space
+  (target = default + scale * action), when a teacher is attached.
+
+Actions given to ``step`` are the student's, in the contract's space; the residual reference of the
+teacher env is subtracted before the physics, so targets mean the same for both.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from drivers.robot import ROBOT
+from perception.depth import depth_transform_torch
+from perception.depth_noise import DepthNoise, DepthNoiseConfig
+from policy.contract import DEFAULT_CONTRACT, PolicyContract, assemble, pose_command
+from drivers.robot import DEPTH_HFOV_DEG
+from sim_hw.mjcf import build_mjcf, home_qpos
+from training.dwa import DWA, DWAConfig
+from training.env import NUM_ACTIONS, EnvConfig, KuavoLocoEnv
+from training.nav_rewards import NAV_REWARD_TERMS, NavRewardConfig
+from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
+
+TeacherFn = Callable[[TensorDict], torch.Tensor]  # teacher observation group -> teacher (residual) actions
+
+
+@dataclass
+class NavConfig:
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(
+        num_envs=128, amp=False, residual_reference=True, terrain=TerrainConfig(types=NAV_TERRAIN_TYPES, levels=3)))
+    goal_ahead: tuple[float, float] = (4.5, 6.5)  # m along the tile
+    goal_lateral: float = 1.0  # m, half-range
+    spawn_yaw: float = 0.5  # rad, half-range of the initial heading
+    nominal_speed: float = 0.5  # m/s: time budget = distance / nominal_speed + budget_margin_s
+    budget_margin_s: float = 4.0
+    guidance_every: int = 5  # DWA at 10 Hz
+    depth_every: int = 5  # depth refresh at 10 Hz
+    scan_noise_m: float = 0.02  # per-point height noise of the student's scan
+    scan_bias_m: float = 0.03  # per-episode height offset (elevation-map drift)
+    collision_margin_m: float = 0.15  # base centre closer than this to an obstacle footprint = collision
+    dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1))
+    rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
+    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
+    navigation_guidance: bool = True
+
+
+class DepthRaycaster:
+    """Depth images of the static world from per-env camera poses, by ``mj_multiRay`` (one call per env).
+
+    Why rays and not the renderer: training needs hundreds of tiny (18 x 32) images per step without a GL
+    context; the emulator renders the real camera. Only world geoms (group 0) are hit: the robot's own
+    body is not in the image (its arms stay below the camera's view at nominal pose)."""
+
+    def __init__(self, model: mujoco.MjModel, contract: PolicyContract = DEFAULT_CONTRACT):
+        self.model = model
+        self.data = mujoco.MjData(model)
+        mujoco.mj_forward(model, self.data)
+        w, h = contract.depth.out_w, contract.depth.out_h
+        tan_x = math.tan(math.radians(DEPTH_HFOV_DEG) / 2.0)
+        u = ((np.arange(w) + 0.5) * 2.0 / w - 1.0) * tan_x
+        v = (1.0 - (np.arange(h) + 0.5) * 2.0 / h) * tan_x * h / w
+        uu, vv = np.meshgrid(u, v)
+        self.rays = np.stack([uu.ravel(), vv.ravel(), -np.ones(w * h)], axis=1)  # camera frame, unit z depth
+        self.shape = (h, w)
+        self.groups = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
+        self._geom = np.empty(w * h, dtype=np.int32)
+        self._dist = np.empty(w * h, dtype=np.float64)
+        self.cutoff = contract.depth.far * 2.0
+
+    def render(self, cam_pos: np.ndarray, cam_rot: np.ndarray) -> np.ndarray:
+        """(B, H, W) z-depth in metres (0 = no hit) for camera positions (B, 3) and rotations (B, 3, 3)."""
+        out = np.zeros((len(cam_pos), *self.shape), dtype=np.float32)
+        n = len(self.rays)
+        for i in range(len(cam_pos)):
+            world = np.ascontiguousarray(self.rays @ cam_rot[i].T).ravel()
+            mujoco.mj_multiRay(self.model, self.data, cam_pos[i], world, self.groups, 1, -1,
+                               self._geom, self._dist, None, n, self.cutoff)
+            out[i] = np.where(self._geom >= 0, self._dist, 0.0).reshape(self.shape)
+        return out
+
+
+def _camera_in_base() -> tuple[np.ndarray, np.ndarray]:
+    """Depth camera pose in the base frame at the nominal head pose (head joints are held in training)."""
+    from sim_hw.scenes import build_scene
+
+    m = mujoco.MjModel.from_xml_string(build_mjcf(ROBOT, build_scene("flat"), "position", 0.005))
+    d = mujoco.MjData(m)
+    d.qpos[:] = home_qpos(ROBOT, (0.0, 0.0), 0.0, 0.0)
+    mujoco.mj_forward(m, d)  # mj_kinematics leaves cameras unset
+    base, cam = m.body("base_link").id, m.camera("depth_camera").id
+    r_b = d.xmat[base].reshape(3, 3)
+    return r_b.T @ (d.cam_xpos[cam] - d.xpos[base]), r_b.T @ d.cam_xmat[cam].reshape(3, 3)
+
+
+class KuavoNavEnv(KuavoLocoEnv):
+    """Goal-reaching over the terrain grid, with the composite teacher's labels and the student's observation."""
+
+    reward_terms = NAV_REWARD_TERMS
+
+    def __init__(self, cfg: NavConfig = NavConfig(), teacher: TeacherFn | None = None,
+                 contract: PolicyContract = DEFAULT_CONTRACT):
+        self.nav = cfg
+        self.contract = contract
+        self.teacher = teacher
+        n = cfg.env.num_envs
+        self.goal = np.zeros((n, 3))
+        self.budget_steps = np.ones(n, dtype=np.int64)
+        self.scan_bias = np.zeros(n)
+        self.min_obstacle_distance = np.full(n, np.inf)
+        self.student_action = np.zeros((n, NUM_ACTIONS))
+        self._obs_calls = 0
+        self._depth = None
+        cfg.rewards.validate(NAV_REWARD_TERMS)
+        env_cfg = replace(cfg.env, rewards=cfg.rewards, amp=False)
+        super().__init__(env_cfg)
+        self.dwa = DWA(cfg.dwa)
+        self.raycaster = DepthRaycaster(self.base_model, contract)
+        self.cam_pos_b, self.cam_rot_b = _camera_in_base()
+        self.depth_noise = DepthNoise(cfg.depth_noise)
+        self.torch_gen = torch.Generator().manual_seed(cfg.env.seed)
+        self._circles, self._circle_mask = self._tile_obstacles()
+        self._depth = np.zeros((n, *self.raycaster.shape), dtype=np.float32)
+        self._refresh_depth()
+        self.obs = self._observations()
+
+    # --- setup ------------------------------------------------------------------------------
+    def _tile_obstacles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle circles per tile (levels, types, M, 3), padded, with a validity mask."""
+        circles = self.terrain.scene.obstacle_circles()
+        lv, ty = self.terrain.origins.shape[:2]
+        t = self.terrain.cfg
+        per_tile = [[[] for _ in range(ty)] for _ in range(lv)]
+        for c in circles:
+            li, ti = int(c[0] // t.tile_length), int(round(c[1] / t.tile_width))
+            if 0 <= li < lv and 0 <= ti < ty:
+                per_tile[li][ti].append(c)
+        m = max(1, max(len(p) for row in per_tile for p in row))
+        out, mask = np.zeros((lv, ty, m, 3)), np.zeros((lv, ty, m), dtype=bool)
+        for li in range(lv):
+            for ti in range(ty):
+                k = len(per_tile[li][ti])
+                if k:
+                    out[li, ti, :k] = per_tile[li][ti]
+                    mask[li, ti, :k] = True
+        return out, mask
+
+    # --- episodes ---------------------------------------------------------------------------
+    def _reset_envs(self, ids: np.ndarray, initial: bool = False) -> None:
+        super()._reset_envs(ids, initial)
+        if len(ids) == 0:
+            return
+        cfg, rng, k = self.nav, self.rng, len(ids)
+        origin = self.terrain.origins[self.level[ids], self.tile_type[ids]]
+        yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, k)
+        for j, i in enumerate(ids):  # re-spawn with the navigation heading range
+            z = float(self.terrain.scene.height_at(self.spawn_xy[i, 0], self.spawn_xy[i, 1])) + 0.01
+            self.state[i, self.layout.qpos] = home_qpos(ROBOT, tuple(self.spawn_xy[i]), float(yaw[j]), z)
+        goal_xy = origin + np.stack([rng.uniform(*cfg.goal_ahead, k), rng.uniform(-cfg.goal_lateral, cfg.goal_lateral, k)], 1)
+        self.goal[ids] = np.concatenate([goal_xy, rng.uniform(-math.pi, math.pi, (k, 1))], 1)
+        dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
+        lo, hi = self.contract.time_budget_s
+        budget = np.clip(dist / cfg.nominal_speed + cfg.budget_margin_s, lo, hi)
+        self.budget_steps[ids] = np.round(budget / self.cfg.policy_dt).astype(np.int64)
+        self.scan_bias[ids] = rng.uniform(-cfg.scan_bias_m, cfg.scan_bias_m, k)
+        self.min_obstacle_distance[ids] = np.inf
+        self.student_action[ids] = 0.0
+        self.commands[ids] = 0.0
+
+    def _resample_commands(self, ids: np.ndarray) -> None:
+        self.cmd_timer[ids] = np.inf  # commands come from the navigation guidance
+
+    def episode_limit(self) -> np.ndarray:
+        return self.budget_steps
+
+    def time_left(self) -> np.ndarray:
+        return (self.budget_steps - self.episode_length_buf.numpy()) * self.cfg.policy_dt
+
+    def goal_distance(self) -> np.ndarray:
+        return np.linalg.norm(self.goal[:, :2] - self.base_pos[:, :2], axis=1)
+
+    def _terminations(self, fallen: np.ndarray) -> np.ndarray:
+        d = self.terrain.scene.distance_to_obstacles(self.base_pos[:, 0], self.base_pos[:, 1])
+        self.min_obstacle_distance = np.minimum(self.min_obstacle_distance, d)
+        self.collided = d < self.nav.collision_margin_m
+        return fallen | self.collided
+
+    # --- stepping ---------------------------------------------------------------------------
+    def step(self, actions: torch.Tensor):
+        """Apply student actions (contract space): the teacher env's residual origin is removed first."""
+        a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -self.cfg.action_clip, self.cfg.action_clip)
+        self.student_action = a.copy()
+        residual = a - (self.action_origin() - self.default_q) / self.cfg.action_scale
+        out = super().step(torch.from_numpy(residual))
+        return out
+
+    def _update_guidance(self) -> None:
+        pose = np.stack([self.base_pos[:, 0], self.base_pos[:, 1], self.yaw], 1)
+        if self.nav.navigation_guidance:
+            vel = np.stack([self.base_lin_vel[:, 0], self.base_ang_vel[:, 2]], 1)
+            circles = self._circles[self.level, self.tile_type]
+            mask = self._circle_mask[self.level, self.tile_type]
+            v, w = self.dwa(torch.from_numpy(pose), torch.from_numpy(vel), torch.from_numpy(self.goal[:, :2]),
+                            torch.from_numpy(circles), torch.from_numpy(mask))
+            v, w = v.numpy(), w.numpy()
+        else:  # ablation "w/o nav. guidance" (paper 4.1): the command is the robot's own current velocity
+            v = np.clip(self.base_lin_vel[:, 0], 0.0, self.nav.dwa.v_max)
+            w = np.clip(self.base_ang_vel[:, 2], -self.nav.dwa.omega_max, self.nav.dwa.omega_max)
+        self.commands[:, 0], self.commands[:, 1] = v, w
+
+    def _refresh_depth(self) -> None:
+        cam_pos = self.base_pos + np.einsum("nij,j->ni", self.rot, self.cam_pos_b)
+        cam_rot = self.rot @ self.cam_rot_b
+        raw = torch.from_numpy(self.raycaster.render(cam_pos, cam_rot))
+        noisy = self.depth_noise(raw, self.torch_gen)
+        self._depth = depth_transform_torch(noisy, self.contract.depth).numpy()
+
+    def _observations(self) -> TensorDict:
+        if self._depth is None:  # during the base constructor
+            return super()._observations()
+        if self._obs_calls % self.nav.guidance_every == 0:
+            self._update_guidance()
+        if self._obs_calls % self.nav.depth_every == 0:
+            self._refresh_depth()
+        self._obs_calls += 1
+        teacher_obs = super()._observations()
+        n = self.num_envs
+        heights = self.scan_grid.sample(self.terrain.scene.height_at, self.base_pos, self.yaw)
+        heights = heights + self.scan_bias[:, None] + self.rng.normal(0.0, self.nav.scan_noise_m, heights.shape)
+        scan = self.scan_grid.encode(self.base_pos[:, 2], heights)
+        pose_cmd = pose_command(self.base_pos[:, :2], self.yaw, self.goal[:, :2], self.goal[:, 2])
+        student = assemble(self.contract, pose_cmd=pose_cmd, base_ang_vel=self.base_ang_vel, projected_gravity=self.gravity,
+                           joint_pos=self.q[:, :NUM_ACTIONS], joint_vel=self.qd[:, :NUM_ACTIONS],
+                           last_action=self.student_action, time_left=self.time_left(), height_scan=scan,
+                           depth=self._depth)
+        policy = teacher_obs["policy"]
+        extra = np.concatenate([pose_cmd, self.time_left()[:, None] * 0.1], 1).astype(np.float32)
+        groups = {"policy": policy, "critic": torch.cat([policy, torch.from_numpy(extra)], 1),
+                  **{k: torch.from_numpy(v) for k, v in student.items()}}
+        if self.teacher is not None:
+            with torch.inference_mode():
+                residual = self.teacher(TensorDict({"policy": policy}, batch_size=[n])).numpy()
+            groups["teacher_action"] = torch.from_numpy(self.full_actions(residual).astype(np.float32))
+        return TensorDict(groups, batch_size=[n])
+
+    def _episode_log(self, done_ids: np.ndarray) -> dict[str, float]:
+        log = super()._episode_log(done_ids)
+        if len(done_ids):
+            reached = self.goal_distance()[done_ids] < 1.0
+            log["Nav/success"] = float((reached & ~self._terminated[done_ids]).mean())
+            log["Nav/collision"] = float(self.collided[done_ids].mean())
+        return log
+
+    def _update_curriculum(self, done_ids: np.ndarray) -> None:
+        """Level up on success, down on failure (the terrain grid's geography curriculum)."""
+        if len(done_ids) == 0:
+            return
+        ok = (self.goal_distance()[done_ids] < 1.0) & ~self._terminated[done_ids]
+        lvl = self.level[done_ids] + ok.astype(int) - (~ok).astype(int)
+        self.level[done_ids] = np.clip(lvl, 0, self.cfg.terrain.levels - 1)
