@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from training.student import ABLATIONS
+from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS
 
 
@@ -27,6 +29,22 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--level", type=int, default=2, help="terrain difficulty level")
     e.add_argument("--seed", type=int, default=123)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default next to the checkpoint)")
+    s = sub.add_parser("student", help="Stage 1 (DAgger) + Stage 2 (PPO + BC) from a teacher checkpoint, then export")
+    s.add_argument("--teacher", type=Path, required=True, help="locomotion-teacher checkpoint (latest.pt)")
+    s.add_argument("--preset", choices=sorted(STUDENT_PRESETS), default="cpu")
+    s.add_argument("--out", type=Path, default=None, help="run folder (default runs/student_<preset>[_<ablation>])")
+    s.add_argument("--ablation", choices=ABLATIONS, default=None, help="the paper's ablations (section 4.1)")
+    s.add_argument("--dagger-rounds", type=int, default=None, help="train Stage 1 until this many rounds")
+    s.add_argument("--ppo-iterations", type=int, default=None, help="train Stage 2 until this iteration")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--nthread", type=int, default=2, help="physics threads")
+    v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
+    v.add_argument("--policy", type=Path, required=True, help="exported student (TorchScript)")
+    v.add_argument("--envs", type=int, default=64, help="robots per scene")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--level", type=int, default=1, help="terrain difficulty level")
+    v.add_argument("--name", default="ours", help="row name in the table")
+    v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     args = p.parse_args(argv)
     if args.cmd == "teacher":
         from training.teacher import train_teacher
@@ -41,6 +59,25 @@ def main(argv: list[str] | None = None) -> int:
         if not args.checkpoint.is_file():
             p.error(f"no checkpoint at {args.checkpoint}")
         run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out)
+    elif args.cmd == "student":
+        from training.student import StudentRun, train_student
+
+        if not args.teacher.is_file():
+            p.error(f"no teacher checkpoint at {args.teacher}")
+        out = args.out or Path(f"runs/student_{args.preset}" + (f"_{args.ablation}" if args.ablation else ""))
+        path = train_student(StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread),
+                             args.dagger_rounds, args.ppo_iterations)
+        print(f"student: {path}")
+    elif args.cmd == "eval":
+        from policy.export import ContractError
+        from training.evaluate import evaluate, table
+
+        try:
+            result = evaluate(args.policy, args.envs, args.seed, args.level, args.out or args.policy.parent / "eval",
+                              args.name)
+        except ContractError as e:
+            p.error(str(e))
+        print(table([result]))
     return 0
 
 

@@ -368,7 +368,11 @@ class KuavoLocoEnv(VecEnv):
         return origin
 
     def full_actions(self, actions: np.ndarray) -> np.ndarray:
-        """The contract's action (target = default + scale * action) for this step's teacher ``actions``."""
+        """The contract's action (target = default + scale * action) for this step's teacher ``actions``
+        (arms held at nominal unless ``arms_active``, as ``step`` does)."""
+        actions = np.array(actions, dtype=np.float64)
+        if not self.cfg.arms_active:
+            actions[:, ARMS] = 0.0
         return (self.action_origin() - self.default_q) / self.cfg.action_scale + actions
 
     def _apply_pushes(self) -> None:

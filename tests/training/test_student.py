@@ -1,0 +1,157 @@
+"""Training II: the navigation env, the composite teacher's labels, DAgger's aggregation, PPO + BC,
+the smoke pipeline end to end (Stage 1 + Stage 2 + export + contract check) and the evaluation run."""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from policy.export import load_policy
+from training.composite_teacher import TeacherCheckpoint
+from training.distill import AggregatedDataset
+from training.student import StudentRun, make_env, nav_config, train_student
+from training.teacher import train_teacher
+
+
+@pytest.fixture(scope="module")
+def teacher_ckpt(tmp_path_factory):
+    torch.set_num_threads(1)
+    return train_teacher("smoke", tmp_path_factory.mktemp("teacher"), iterations=2, nthread=1)
+
+
+@pytest.fixture(scope="module")
+def env(teacher_ckpt):
+    t = TeacherCheckpoint.read(teacher_ckpt)
+    e = make_env(t, nav_config("smoke", t, seed=3, nthread=1))
+    yield e
+    e.close()
+
+
+def test_checkpoint_records_how_the_teacher_acts(teacher_ckpt):
+    t = TeacherCheckpoint.read(teacher_ckpt)
+    assert t.preset == "smoke" and t.residual_reference and 0.0 <= t.gain_blend <= 1.0
+    kp, _ = t.gains()
+    assert kp.shape == (28,)
+
+
+def test_student_groups_follow_the_contract(env):
+    c = env.contract
+    obs = env.get_observations()
+    assert obs["proprio"].shape == (env.num_envs, c.proprio_size)
+    assert obs["height_scan"].shape == (env.num_envs, *c.height_scan_shape)
+    assert obs["depth"].shape == (env.num_envs, *c.depth_shape)
+    assert obs["teacher_action"].shape == (env.num_envs, 26)
+    assert obs["critic"].shape[1] == obs["policy"].shape[1] + 4
+    for k in ("proprio", "height_scan", "depth", "teacher_action"):
+        assert torch.isfinite(obs[k]).all(), k
+    assert (obs["depth"] >= -0.5).all() and (obs["depth"] <= 0.5).all()
+    time_left = obs["proprio"][:, -1] / 0.1  # the last proprio term, scale 0.1
+    assert torch.allclose(time_left, torch.as_tensor(env.time_left(), dtype=torch.float32), atol=1e-4)
+
+
+def test_depth_of_the_floor_matches_the_camera_geometry(env):
+    """Straight down the optical axis of a level camera pitched by p at height h, the floor is h / sin(p) away."""
+    h, pitch = 1.0, math.radians(30.0)
+    c, s = math.cos(pitch), math.sin(pitch)
+    # camera frame: x right, y up, -z forward; looking along +x world, pitched down by `pitch`
+    forward, up = np.array([c, 0.0, -s]), np.array([s, 0.0, c])
+    right = np.cross(forward, up)
+    rot = np.stack([right, up, -forward], axis=1)
+    pos = np.array([[-5.0, -20.0, h]])  # outside the terrain tiles: bare floor
+    depth = env.raycaster.render(pos, rot[None])[0]
+    hh, ww = depth.shape
+    centre = depth[hh // 2 - 1:hh // 2 + 1, ww // 2 - 1:ww // 2 + 1].mean()
+    assert abs(centre - h / s) < 0.08  # the four centre rays straddle the axis
+    assert (depth[: hh // 4] == 0).sum() > 0 or depth[: hh // 4].min() > centre  # farther up the image
+
+
+def test_teacher_label_reproduces_the_teacher_targets(env):
+    """Stepping with the label in contract space gives the joint targets the teacher's own action gives."""
+    obs = env.get_observations()
+    label = obs["teacher_action"].clone()
+    from tensordict import TensorDict
+
+    residual = env.teacher(TensorDict({"policy": obs["policy"]}, batch_size=[env.num_envs])).numpy().copy()
+    residual[:, 12:] = 0.0  # the arms are held at nominal in the teacher's training
+    expected = np.clip(env.action_origin() + env.cfg.action_scale * residual, env.lower, env.upper)
+    env.step(label)
+    assert np.allclose(env.targets[:, :26], expected, atol=1e-5)
+
+
+def test_reservoir_keeps_a_bounded_uniform_sample():
+    ds = AggregatedDataset(1000, {"x": (1,)}, seed=0)
+    for r in range(10):  # ten rounds of 1000 samples, each tagged with its round
+        ds.add({"x": torch.full((1000, 1), float(r))})
+    assert ds.size == 1000 and ds.seen == 10_000
+    counts = np.bincount(ds.data["x"][:, 0].long().numpy(), minlength=10)
+    assert counts.min() > 60 and counts.max() < 140  # ~100 per round, not only the last rounds
+
+
+def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_path):
+    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "run", nthread=1))
+    policy = load_policy(path)  # the loader's contract check and golden pairs
+    prov = policy.provenance
+    assert prov["stage1_rounds"] == 2 and prov["stage2_iterations"] == 2
+    assert prov["update_time_s"]["dagger_update_s"] > 0 and prov["update_time_s"]["ppo_update_s"] > 0
+    assert (tmp_path / "run" / "stage1.pt").exists() and (tmp_path / "run" / "stage2.pt").exists()
+    logged = [json.loads(line) for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
+    assert [r["teacher_acts"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
+    assert logged[1]["dataset"] > logged[0]["dataset"]  # aggregated, not replaced
+
+
+def test_ablations_change_the_stages(teacher_ckpt, tmp_path):
+    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "s1", "no_stage2", nthread=1))
+    assert load_policy(path).provenance.get("stage2_iterations") is None
+    assert not (tmp_path / "s1" / "stage2.pt").exists()
+    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "rl", "no_loco_teacher", nthread=1))
+    assert load_policy(path).provenance.get("stage1_rounds") is None
+    with pytest.raises(ValueError, match="unknown ablation"):
+        StudentRun(teacher_ckpt, "smoke", tmp_path / "x", "no_everything")
+
+
+def test_bc_term_pulls_the_actor_to_the_teacher(env):
+    """PPOBC with lambda > 0 adds the BC loss; its gradient step reduces the action error on the batch."""
+    import copy
+
+    from rsl_rl.runners import OnPolicyRunner
+
+    from training.student import stage2_config
+
+    runner = OnPolicyRunner(env, copy.deepcopy(stage2_config("smoke", 5.0)), log_dir=None, device="cpu")
+    alg = runner.alg
+    with torch.no_grad():
+        alg.actor.mlp[-1].bias.add_(1.0)  # start far from the teacher
+    probe = env.get_observations().clone()
+
+    def error() -> float:
+        with torch.no_grad():
+            return torch.nn.functional.mse_loss(alg.actor(probe), probe["teacher_action"]).item()
+
+    before = error()
+    obs = probe
+    for _ in range(6):
+        with torch.inference_mode():
+            actions = alg.act(obs)
+        obs, rew, dones, extras = env.step(actions)
+        alg.process_env_step(obs, rew, dones, extras)
+    alg.compute_returns(obs)
+    losses = alg.update()
+    assert "bc" in losses and losses["bc"] > 0.5
+    assert error() < before - 1e-3
+
+
+def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
+    from training.evaluate import evaluate
+
+    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "run", "no_stage2", nthread=1))
+    result = evaluate(path, envs=2, seed=0, level=0, out=tmp_path / "eval")
+    for k in ("NSR", "PO", "flat", "beam", "joint_acc", "smoothness"):
+        assert k in result
+    assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
+    assert (tmp_path / "eval" / "eval.md").read_text().startswith("| Method |")
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["name"] == "ours"
+    assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000

@@ -1,0 +1,180 @@
+"""``guidewalk-train eval``: an exported student on fixed scenes, scored the paper's way.
+
+Scenes: the obstacle field (NSR, T, PO, trajectory smoothness) and the six terrains (TSR), each at a
+fixed difficulty level and seed, ``envs`` robots per scene, deterministic policy (the TorchScript
+file, loaded through the contract check). Joint acceleration is the mean over 400-step rollouts on
+the terrains. Writes ``eval.json``, ``eval.md`` (the layout of the paper's Table 1, one row per
+policy) and ``trajectories.png`` (32 robots from one start with random headings to one goal among
+the same obstacles) into the output folder.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from drivers.robot import ROBOT
+from policy.export import LoadedPolicy, load_policy
+from sim_hw.mjcf import home_qpos
+from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, terrain_success_rate,
+                              trajectory_smoothness)
+from training.nav_env import KuavoNavEnv, NavConfig
+from training.terrain import TERRAIN_TYPES, TerrainConfig
+
+SCENES = ("obstacles", *TERRAIN_TYPES)
+PAPER_TABLE1 = {  # GuideWalk, paper Table 1
+    "T": 15.51, "NSR": 99.0, "PO": 0.65, "flat": 100.0, "stairs_up": 96.8, "stairs_down": 98.5,
+    "slope_up": 98.8, "slope_down": 96.9, "beam": 99.8}
+JOINT_ACC_STEPS = 400
+
+
+def gain_blend_of(policy: LoadedPolicy) -> float:
+    """The hold/policy gain blend the policy's contract gains correspond to (legs, where they differ)."""
+    kp, lo, hi = np.asarray(policy.contract.kp), ROBOT.kp[:26], ROBOT.hold_kp[:26]
+    legs = np.abs(hi - lo) > 1e-9
+    return float(np.clip(np.mean((kp[legs] - lo[legs]) / (hi[legs] - lo[legs])), 0.0, 1.0))
+
+
+def _scene_env(scene: str, envs: int, seed: int, level: int, blend: float, spawn_yaw: float = 0.5,
+               same_start: bool = False) -> KuavoNavEnv:
+    cfg = NavConfig(spawn_yaw=spawn_yaw)
+    cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=blend, max_init_level=0,
+                      terrain=TerrainConfig(types=(scene,), levels=level + 1),
+                      dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
+    env = KuavoNavEnv(cfg)
+    env.level[:] = level
+    env.tile_type[:] = 0
+    if same_start:  # one start and one goal for everyone (the trajectory figure); headings stay random
+        env.rng = np.random.default_rng(seed)
+    ids = np.arange(envs)
+    env._reset_envs(ids)
+    if same_start:
+        origin = env.terrain.origins[level, 0]
+        env.spawn_xy[:] = origin
+        for i in ids:
+            yaw = env.rng.uniform(-math.pi, math.pi)
+            env.state[i, env.layout.qpos] = home_qpos(ROBOT, tuple(origin), float(yaw), 0.01)
+        env.goal[:] = (*(origin + np.array([6.0, 0.0])), 0.0)
+    env._refresh_views(ids)
+    env.obs = env._observations()
+    return env
+
+
+def rollout(policy: LoadedPolicy, env: KuavoNavEnv, steps: int | None = None) -> tuple[list[EpisodeRecord], np.ndarray]:
+    """Run every env once (no resets counted: an env's episode ends at its first done); returns the
+    episode records and the joint accelerations (T, N, 26) of the live envs (0 after their end)."""
+    n = env.num_envs
+    horizon = steps or int(env.budget_steps.max())
+    xy, gd, od, fall, coll = (np.zeros((horizon, n, 2)), np.zeros((horizon, n)), np.full((horizon, n), np.inf),
+                              np.zeros((horizon, n), bool), np.zeros((horizon, n), bool))
+    qdd = np.zeros((horizon, n, 26))
+    done = np.zeros(n, dtype=bool)
+    ended_at = np.full(n, horizon)
+    limit = env.budget_steps.copy()
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for t in range(horizon):
+            action = policy(obs["proprio"], obs["height_scan"], obs["depth"])
+            pre_xy, pre_goal = env.base_pos[:, :2].copy(), env.goal[:, :2].copy()
+            obs, _, dones, extras = env.step(action)
+            d = dones.numpy()
+            terminated = d & ~extras["time_outs"].numpy()
+            live = ~done
+            # an env that ended this step was reset; record its last state from before the reset
+            xy[t] = np.where(d[:, None], pre_xy, env.base_pos[:, :2])
+            gd[t] = np.where(d, np.linalg.norm(pre_goal - pre_xy, axis=1), env.goal_distance())
+            od[t] = env.terrain.scene.distance_to_obstacles(xy[t, :, 0], xy[t, :, 1])
+            fall[t] = terminated & ~env.collided
+            coll[t] = terminated & env.collided
+            qdd[t] = np.where(live[:, None], env.qdd[:, :26], 0.0)
+            ended_at[live & d] = t + 1
+            done |= d
+            if done.all() and steps is None:
+                horizon = t + 1
+                break
+    records = []
+    for i in range(n):
+        end = min(ended_at[i], horizon)
+        records.append(EpisodeRecord(xy[:end, i], gd[:end, i], od[:end, i], fall[:end, i], coll[:end, i],
+                                     env.cfg.policy_dt, float(limit[i] * env.cfg.policy_dt)))
+    return records, qdd[:horizon]
+
+
+def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, out: Path | None = None,
+             name: str = "ours") -> dict:
+    torch.set_num_threads(1)
+    policy = load_policy(policy_path)
+    blend = gain_blend_of(policy)
+    result: dict = {"policy": str(policy_path), "name": name, "envs": envs, "seed": seed, "level": level,
+                    "provenance": policy.provenance}
+    accs = []
+    for scene in tqdm(SCENES, desc=f"eval[{name}]", unit="scene"):
+        env = _scene_env(scene, envs, seed, level, blend)
+        records, qdd = rollout(policy, env)
+        if scene == "obstacles":
+            result.update(navigation_metrics(records))
+            result["smoothness"] = float(np.mean([trajectory_smoothness(r.xy) for r in records]))
+        else:
+            result[scene] = terrain_success_rate(records)
+            env_acc = _scene_env(scene, envs, seed + 1, level, blend)
+            _, qdd = rollout(policy, env_acc, steps=JOINT_ACC_STEPS)
+            accs.append(mean_joint_acceleration(qdd))
+            env_acc.close()
+        env.close()
+    result["joint_acc"] = float(np.mean(accs))
+    result["trajectories"] = trajectory_figure(policy, seed, level, out) if out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
+        (out / "eval.md").write_text(table([result]))
+    return result
+
+
+def trajectory_figure(policy: LoadedPolicy, seed: int, level: int, out: Path, robots: int = 32) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
+    env = _scene_env("obstacles", robots, seed, level, gain_blend_of(policy), same_start=True)
+    goal, start = env.goal[0].copy(), env.spawn_xy[0].copy()  # before the rollout's resets redraw them
+    records, _ = rollout(policy, env)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for x, y, r in env.terrain.scene.obstacle_circles():
+        ax.add_patch(Circle((x, y), r, color="0.5", alpha=0.7))
+    for rec in records:
+        ok = navigation_metrics([rec])["NSR"] > 0
+        ax.plot(rec.xy[:, 0], rec.xy[:, 1], color="tab:blue" if ok else "tab:red", lw=1, alpha=0.8)
+    ax.add_patch(Circle((goal[0], goal[1]), 1.0, fill=False, color="tab:green", ls="--"))
+    ax.plot(*start, "ko")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{robots} robots, random initial headings (blue: reached, red: failed)")
+    path = out / "trajectories.png"
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    env.close()
+    return str(path)
+
+
+def table(results: list[dict], with_paper: bool = True) -> str:
+    """Markdown in the layout of the paper's Table 1 (T, NSR, PO on obstacles; TSR per terrain)."""
+    cols = ["T", "NSR", "PO", *TERRAIN_TYPES]
+    head = "| Method | T (s) | NSR (%) | PO (m) | " + " | ".join(f"{c} TSR (%)" for c in TERRAIN_TYPES) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    rows = [(r["name"], r) for r in results] + ([("GuideWalk (paper)", PAPER_TABLE1)] if with_paper else [])
+    for name, r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c, float("nan"))
+            cells.append("--" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}" if c in ("T", "PO") else f"{v:.1f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
