@@ -2,8 +2,11 @@
 - raw physics of the CPU backend (mujoco.rollout, 2 threads): physics steps/s and policy steps/s;
 - the teacher env's full env-steps/s (observations, rewards, resets and PPO actor inference), as a
   ratio to the raw policy-step figure (goal >= 0.5);
-- the PPO(+AMP) update time per iteration of the cpu preset.
-Run: python bench/train_throughput.py [--envs 512]
+- the PPO(+AMP) update time per iteration of the cpu preset;
+- the student (navigation) env with ray-cast noisy depth, DWA at 10 Hz, composite-teacher labels and
+  student inference: env-steps/s; and the time per policy update of DAgger (one minibatch) and of
+  PPO + BC (one minibatch), the pair the paper reports as 0.08 s vs 0.24 s.
+Run: python bench/train_throughput.py [--envs 512] [--student-envs 128]
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from training.env import KuavoLocoEnv
+from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS, env_config, train_config
 
 
@@ -29,6 +33,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--envs", type=int, default=PRESETS["cpu"]["env"]["num_envs"])
     p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--student-envs", type=int, default=STUDENT_PRESETS["cpu"]["envs"])
     args = p.parse_args()
     torch.set_num_threads(1)
     cfg = env_config("cpu")
@@ -64,10 +69,72 @@ def main() -> None:
     print(f"teacher env, full step incl. obs/rewards/resets/PPO inference: {full:,.0f} env-steps/s "
           f"(ratio {full / policy_raw:.2f}, goal >= 0.5)")
     print(f"PPO+AMP update per iteration (cpu preset, {n} x {steps} samples): {update_s:.2f} s")
-    print("student env with depth: not built yet (Training II)")
-    print(json.dumps({"envs": n, "physics_steps_per_s": round(raw), "policy_steps_per_s_raw": round(policy_raw),
-                      "env_steps_per_s": round(full), "ratio": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3)}))
     env.close()
+    student = student_figures(args.student_envs)
+    print(f"student env ({args.student_envs} envs, depth 18x32 ray-cast at 10 Hz, DWA 10 Hz, teacher labels, student "
+          f"inference): {student['env_steps_per_s']:,.0f} env-steps/s")
+    print(f"time per policy update: DAgger {student['dagger_update_s']:.3f} s, PPO+BC {student['ppo_bc_update_s']:.3f} s "
+          f"(ratio {student['ppo_bc_update_s'] / student['dagger_update_s']:.1f}; paper 0.08 s vs 0.24 s)")
+    print(json.dumps({"envs": n, "physics_steps_per_s": round(raw), "policy_steps_per_s_raw": round(policy_raw),
+                      "env_steps_per_s": round(full), "ratio": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
+                      "student": {k: round(v, 4) for k, v in student.items()}}))
+
+
+def student_figures(num_envs: int) -> dict[str, float]:
+    """The Stage 1 collection step and the two update times, with a random-weight teacher of the cpu
+    preset's size (a timing fixture: the cost does not depend on the weights)."""
+    from dataclasses import replace
+
+    from policy.networks import StudentNet
+    from training.distill import AggregatedDataset, student_forward
+    from training.nav_env import KuavoNavEnv, NavConfig
+    from training.student import stage2_config
+
+    cfg = NavConfig()
+    cfg.env = replace(cfg.env, num_envs=num_envs)
+    env = KuavoNavEnv(cfg)
+    teacher = OnPolicyRunner(env, copy.deepcopy(train_config("cpu", amp=False)), log_dir=None, device="cpu").alg.actor
+    env.teacher = teacher
+    env.obs = env._observations()
+    net = StudentNet()
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(5):
+            obs, *_ = env.step(student_forward(net, obs))
+        steps = 25
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            obs, *_ = env.step(student_forward(net, obs))
+        sps = steps * num_envs / (time.perf_counter() - t0)
+    batch = min(4096, num_envs * 24)
+    shapes = {k: tuple(obs[k].shape[1:]) for k in ("proprio", "height_scan", "depth", "teacher_action")}
+    ds = AggregatedDataset(batch, shapes)
+    while ds.size < batch:
+        ds.add({k: obs[k] for k in shapes})
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    b = ds.sample(batch)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        loss = torch.nn.functional.mse_loss(student_forward(net, b), b["teacher_action"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dagger_s = (time.perf_counter() - t0) / 3
+    runner = OnPolicyRunner(env, copy.deepcopy(stage2_config("cpu", 0.2)), log_dir=None, device="cpu")
+    alg = runner.alg
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(runner.cfg["num_steps_per_env"]):
+            actions = alg.act(obs)
+            obs, rew, dones, extras = env.step(actions)
+            alg.process_env_step(obs, rew, dones, extras)
+        alg.compute_returns(obs)
+    alg.num_learning_epochs, alg.num_mini_batches = 1, max(1, num_envs * runner.cfg["num_steps_per_env"] // batch)
+    t0 = time.perf_counter()
+    alg.update()
+    ppo_s = (time.perf_counter() - t0) / alg.num_mini_batches
+    env.close()
+    return {"env_steps_per_s": sps, "dagger_update_s": dagger_s, "ppo_bc_update_s": ppo_s, "minibatch": batch}
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Each round the student acts in the navigation env (the teacher acts in the first ``teacher_rounds``
 rounds, DAgger's beta = 1 start), the composite teacher labels every visited state
 (``teacher_action``), the labelled tuples join an aggregated dataset, and the student is trained
-with MSE on actions over that dataset.
+with MSE on actions over minibatches drawn from that whole dataset (a fixed number of steps per
+round, so a round's cost does not grow with the dataset).
 
 Why not rsl_rl's ``Distillation``: it fits the student on the latest rollout only (no aggregation)
 and its models take 1-D groups or its own CNN encoders, while ours is the contract's ``StudentNet``
@@ -33,8 +34,8 @@ class DAggerConfig:
     rounds: int = 200
     steps_per_round: int = 24  # per env
     teacher_rounds: int = 1
-    epochs: int = 1
-    batch_size: int = 2048
+    updates_per_round: int = 8  # minibatch steps per round, drawn from the whole aggregated dataset
+    batch_size: int = 1024
     learning_rate: float = 5e-4
     buffer_capacity: int = 100_000  # samples (about 3.5 kB each)
     seed: int = 0
@@ -61,12 +62,10 @@ class AggregatedDataset:
         self.seen += n
         self.size = min(self.capacity, self.seen)
 
-    def batches(self, batch_size: int, epochs: int):
-        for _ in range(epochs):
-            order = torch.as_tensor(self.rng.permutation(self.size))
-            for i in range(0, self.size, batch_size):
-                sel = order[i:i + batch_size]
-                yield {k: v[sel] for k, v in self.data.items()}
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        """A uniform minibatch (without replacement within the batch) from everything kept."""
+        sel = torch.as_tensor(self.rng.choice(self.size, size=min(batch_size, self.size), replace=False))
+        return {k: v[sel] for k, v in self.data.items()}
 
 
 def student_forward(student: torch.nn.Module, obs) -> torch.Tensor:
@@ -112,7 +111,8 @@ class DAgger:
         losses = []
         t0 = time.perf_counter()
         n = 0
-        for batch in self.dataset.batches(self.cfg.batch_size, self.cfg.epochs):
+        for _ in range(self.cfg.updates_per_round):
+            batch = self.dataset.sample(self.cfg.batch_size)
             pred = student_forward(self.student, batch)
             loss = torch.nn.functional.mse_loss(pred, batch["teacher_action"])
             self.optimizer.zero_grad()

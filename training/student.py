@@ -33,12 +33,12 @@ from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
 
 PRESETS: dict[str, dict] = {
-    "smoke": {"envs": 8, "levels": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512),
+    "smoke": {"envs": 8, "levels": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2),
               "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2},
     "cpu": {"envs": 128, "levels": 3, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
             "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4},
     "paper": {"envs": 2048, "levels": 10, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
-                                                                 batch_size=12288),
+                                                                 batch_size=12288, updates_per_round=20),
               "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4},
 }
 
