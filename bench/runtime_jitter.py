@@ -4,7 +4,9 @@ Prints tick lateness p50/p99/max, overruns, sensor-to-command latency (joint-sta
 emulator -> command sent) and, separately, policy inference p50/p99 of the exported-student path
 (PolicyRunner with a random-weight student: a timing fixture only, never a shipped policy) —
 the runtime itself only runs inference in WALK, which needs a trained policy.
-Run: python bench/runtime_jitter.py [--seconds 60]
+With ``--odometry lidar`` it runs the full exteroception path twice, the LiDAR chain inline in the
+runtime process and in its own process (the default), and prints both with their p99 ratio.
+Run: python bench/runtime_jitter.py [--seconds 60] [--odometry lidar]
 """
 from __future__ import annotations
 
@@ -53,21 +55,34 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--out", type=Path, default=Path("runs/bench_jitter"))
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON (e.g. with rt_priority)")
+    p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth")
     args = p.parse_args()
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", str(args.seconds),
-                           "--out", str(args.out), "--no-status", *(["--config", str(args.config)] if args.config else [])],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
-    s = json.loads((args.out / "summary.json").read_text())
+    modes = ["process", "inline"] if args.odometry == "lidar" else [None]
+    results = {}
+    for mode in modes:
+        out = args.out if mode is None else args.out / mode
+        cmd = [sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", str(args.seconds),
+               "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
+        if mode is not None:
+            cmd += ["--odometry", "lidar", "--perception", mode]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
+        s = json.loads((out / "summary.json").read_text())
+        late, s2c = s["lateness_ms"], s["sensor_to_command_ms"]
+        label = "" if mode is None else f"[perception {mode}] "
+        print(f"{label}ticks {s['ticks']} over {args.seconds:g} s, overruns {s['overruns']}  (goal: 0)")
+        print(f"{label}tick lateness ms: p50 {late['p50']:.3f}  p99 {late['p99']:.3f}  max {late['max']:.3f}  (goal: p99 < 1 ms)")
+        print(f"{label}sensor-to-command ms: p50 {s2c['p50']:.2f}  p99 {s2c['p99']:.2f}")
+        results[mode or "default"] = {"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late,
+                                      "sensor_to_command_ms": s2c, "realtime": s.get("realtime"),
+                                      "jitter_png": str(out / "jitter.png")}
+    if len(modes) == 2:
+        a, b = results["inline"]["lateness_ms"]["p99"], results["process"]["lateness_ms"]["p99"]
+        print(f"tick lateness p99, inline / own process: {a:.3f} / {b:.3f} ms = {a / max(b, 1e-6):.1f}x")
     inf = inference_ms()
-    late, s2c = s["lateness_ms"], s["sensor_to_command_ms"]
-    print(f"ticks {s['ticks']} over {args.seconds:g} s, overruns {s['overruns']}  (goal: 0)")
-    print(f"tick lateness ms: p50 {late['p50']:.3f}  p99 {late['p99']:.3f}  max {late['max']:.3f}  (goal: p99 < 1 ms)")
-    print(f"sensor-to-command ms: p50 {s2c['p50']:.2f}  p99 {s2c['p99']:.2f}")
     print(f"policy inference ms (exported student path, 1 thread): p50 {inf['p50']:.3f}  p99 {inf['p99']:.3f}")
-    print(json.dumps({"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late, "sensor_to_command_ms": s2c,
-                      "inference_ms": inf, "realtime": s.get("realtime"), "jitter_png": str(args.out / "jitter.png")}))
+    print(json.dumps({**results, "inference_ms": inf}))
 
 
 if __name__ == "__main__":

@@ -66,6 +66,8 @@ class MsgType(IntEnum):
     IMU = 3
     GROUND_TRUTH = 4
     DEPTH = 5
+    POSE = 6
+    HEIGHT_SCAN = 7
     CONTROL_REQ = 10
     CONTROL_REP = 11
     TELEOP_REQ = 12
@@ -252,6 +254,60 @@ class DepthMsg:
         return cls(units.astype(np.float32) * np.float32(scale), scale)
 
 
+MAX_ABS_POSITION = 1e6  # m: anything farther is a corrupt odometry frame
+MAX_SCAN_POINTS = 4096
+
+
+@dataclass
+class PoseMsg:
+    """Odometry pose of the base in the odometry frame (header stamp: the pose's host monotonic time)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.POSE
+    pos: np.ndarray
+    quat: np.ndarray  # w, x, y, z
+
+    def payload(self) -> bytes:
+        return np.concatenate([self.pos, self.quat]).astype("<f8").tobytes()
+
+    @classmethod
+    def parse(cls, mv: memoryview) -> "PoseMsg":
+        if len(mv) != 7 * 8:
+            raise WireError("bad_length", f"POSE payload {len(mv)} != 56")
+        a = np.frombuffer(mv, dtype="<f8", count=7)
+        _check(a, MAX_ABS_POSITION, "pose")
+        if abs(np.linalg.norm(a[3:]) - 1.0) > 1e-2:
+            raise WireError("out_of_range", "quat is not unit")
+        return cls(a[:3].copy(), a[3:].copy())
+
+
+@dataclass
+class HeightScanMsg:
+    """The encoded height scan (contract order; NaN = unknown cell) sampled at ``base_pos``/``base_yaw``."""
+
+    TYPE: ClassVar[MsgType] = MsgType.HEIGHT_SCAN
+    base_pos: np.ndarray
+    base_yaw: float
+    scan: np.ndarray
+
+    def payload(self) -> bytes:
+        head = struct.pack("<I", len(self.scan)) + np.concatenate([self.base_pos, [self.base_yaw]]).astype("<f8").tobytes()
+        return head + np.asarray(self.scan, dtype="<f4").tobytes()
+
+    @classmethod
+    def parse(cls, mv: memoryview) -> "HeightScanMsg":
+        if len(mv) < 36:
+            raise WireError("bad_length", "HEIGHT_SCAN payload shorter than its 36-byte preamble")
+        (n,) = struct.unpack_from("<I", mv)
+        if not 0 < n <= MAX_SCAN_POINTS or len(mv) != 36 + 4 * n:
+            raise WireError("bad_length", f"HEIGHT_SCAN of {n} points does not match {len(mv)} bytes")
+        pose = np.frombuffer(mv, dtype="<f8", count=4, offset=4)
+        _check(pose, MAX_ABS_POSITION, "height-scan pose")
+        scan = np.frombuffer(mv, dtype="<f4", count=n, offset=36)
+        if np.isinf(scan).any():
+            raise WireError("non_finite", "height scan has an infinite value (unknown cells are NaN)")
+        return cls(pose[:3].copy(), float(pose[3]), scan.astype(np.float32))
+
+
 @dataclass
 class JsonMsg:
     """A JSON object payload for the low-rate request/reply and status kinds."""
@@ -277,9 +333,9 @@ def _reject_constant(name: str) -> None:
     raise ValueError(f"{name} is not allowed")
 
 
-_BINARY = {c.TYPE: c for c in (JointCmdMsg, JointStateMsg, ImuMsg, GroundTruthMsg, DepthMsg)}
+_BINARY = {c.TYPE: c for c in (JointCmdMsg, JointStateMsg, ImuMsg, GroundTruthMsg, DepthMsg, PoseMsg, HeightScanMsg)}
 JSON_TYPES = (MsgType.CONTROL_REQ, MsgType.CONTROL_REP, MsgType.TELEOP_REQ, MsgType.TELEOP_REP, MsgType.STATUS)
-Message = JointCmdMsg | JointStateMsg | ImuMsg | GroundTruthMsg | DepthMsg | JsonMsg
+Message = JointCmdMsg | JointStateMsg | ImuMsg | GroundTruthMsg | DepthMsg | PoseMsg | HeightScanMsg | JsonMsg
 
 
 def encode(msg: Message, seq: int, stamp_ns: int | None = None) -> bytes:

@@ -81,12 +81,12 @@ class ZenohJointBus:
         return BusHealth(True, "", counters)
 
 
-class _LatestSubscriber:
+class LatestSubscriber:
     """Keeps the newest strictly-decoded message of one type from one key: (sensor stamp, received, message)."""
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: wire.MsgType, name: str):
         self.session, self.key = session, key
-        self._decoder = wire.Decoder(name, msg_type)
+        self.decoder = wire.Decoder(name, msg_type)
         self._lock = threading.Lock()
         self._latest: tuple[int, int, wire.Message] | None = None
 
@@ -97,7 +97,7 @@ class _LatestSubscriber:
         self._sub.undeclare()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        out = self._decoder(sample.payload.to_bytes())
+        out = self.decoder(sample.payload.to_bytes())
         if out is not None:
             with self._lock:
                 self._latest = (out[0].stamp_ns, time.monotonic_ns(), out[1])
@@ -107,7 +107,7 @@ class _LatestSubscriber:
             return self._latest
 
 
-class ZenohImu(_LatestSubscriber):
+class ZenohImu(LatestSubscriber):
     """Latest IMU sample (gyro rad/s, specific force m/s², quat w,x,y,z): ``latest()`` -> (stamp, received, ImuMsg)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys):
@@ -117,7 +117,7 @@ class ZenohImu(_LatestSubscriber):
         return self.latest_message()
 
 
-class ZenohGroundTruthPose(_LatestSubscriber):
+class ZenohGroundTruthPose(LatestSubscriber):
     """The emulator's ground-truth base pose as an odometry source (simulation only, clearly labelled)."""
 
     label = "ground truth (emulator)"

@@ -85,6 +85,18 @@ class Keys:
         return f"{self.prefix}/camera/depth"
 
     @property
+    def odometry_pose(self) -> str:
+        return f"{self.prefix}/perception/pose"
+
+    @property
+    def height_scan(self) -> str:
+        return f"{self.prefix}/perception/height_scan"
+
+    @property
+    def perception_status(self) -> str:
+        return f"{self.prefix}/perception/status"
+
+    @property
     def teleop(self) -> str:
         return f"{self.prefix}/teleop/request"
 

@@ -48,8 +48,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth",
                    help="pose source in --sim: the emulator's ground truth, or the full exteroception path "
-                        "(emulated MID-360 over Livox UDP -> LiDAR odometry -> elevation map; depth camera over zenoh). "
-                        "Experimental: perception runs in the runtime process and its GIL-bound work raises tick jitter")
+                        "(emulated MID-360 over Livox UDP -> LiDAR odometry -> elevation map; depth camera over zenoh)")
+    p.add_argument("--perception", choices=("process", "inline"), default="process",
+                   help="with --odometry lidar: the LiDAR chain in its own process (guidewalk-perception, over zenoh), "
+                        "or inside the runtime process, where its GIL-bound work raises tick jitter")
     p.add_argument("--teleop-endpoint", default=None,
                    help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
     p.add_argument("--no-status", action="store_true", help="no live status line")
@@ -117,11 +119,19 @@ class Run:
         self.teleop_session = open_session(listen=[self.teleop_endpoint])
         extra = ["--can-port", "0"] if args.bus == "can" else []
         extero = None
-        if args.odometry == "lidar":
+        self.perception = None
+        if args.odometry == "lidar" and args.perception == "inline":
             from runtime.exteroception import LidarExteroception
 
             extero = LidarExteroception()
             extra += ["--lidar-ports", *map(str, extero.ports), "--depth"]
+        elif args.odometry == "lidar":
+            from runtime.exteroception import RemoteExteroception
+            from runtime.perception_service import start_perception_service
+
+            self.perception = start_perception_service(args.prefix)
+            extero = RemoteExteroception(self.perception.session, self.perception.keys)
+            extra += ["--lidar-ports", *map(str, self.perception.ports), "--depth"]
         link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra)
         self.link = link
         bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
@@ -168,6 +178,8 @@ class Run:
             for part in parts:
                 part.stop()
             link.close()
+            if self.perception is not None:
+                self.perception.close()
 
     def joint_bus(self, link):
         from drivers.zenoh_bus import ZenohJointBus

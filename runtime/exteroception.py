@@ -1,56 +1,146 @@
-"""The runtime's exteroception: MID-360 (Livox UDP) -> LiDAR odometry -> elevation map -> height scan,
-and the depth camera stream. One object serves as the control loop's pose source and extero source.
+"""The runtime's exteroception sources: the LiDAR chain's pose and height scan, and the depth stream.
 
-The same wiring runs on the robot (the receiver bound to the MID-360's host ports) and in ``--sim``
-(the emulator sends its ray-cast MID-360 packets to these ports on 127.0.0.1).
+- ``LidarExteroception``: the chain (``LidarPerception``) inside this process;
+- ``RemoteExteroception``: the chain in its own process (``runtime.perception_service``, the default),
+  read over zenoh, so the registration's Python work never shares a GIL with the 50 Hz tick:
+  the latest pose and height scan, each strictly decoded, with the service's health.
+Both serve the control loop as its pose source and extero source; depth comes from a depth source.
 """
 from __future__ import annotations
 
-import numpy as np
+import json
+import threading
 
+import numpy as np
+import zenoh
+
+from drivers import wire
 from drivers.depth_source import DepthSource
 from drivers.livox.receiver import LivoxReceiver
+from drivers.zenoh_bus import LatestSubscriber
+from drivers.zenoh_link import Keys
 from perception.mapping import TerrainPerception
 from perception.odometry import LidarOdometry, OdometryConfig, base_T_lidar
 
 
-class LidarExteroception:
-    label = "lidar_odometry"
+class LidarPerception:
+    """The LiDAR chain in one object: MID-360 (Livox UDP) -> LiDAR odometry (+ IMU) -> elevation map ->
+    height scan. On the robot the receiver binds the MID-360's host ports; in ``--sim`` the emulator
+    sends its ray-cast packets to them on 127.0.0.1."""
 
-    def __init__(self, depth: DepthSource | None = None, host: str = "127.0.0.1", point_port: int = 0,
-                 imu_port: int = 0):
-        """The receiver binds at once (port 0 = any free port: read ``ports``); ``depth`` may be set before start."""
+    def __init__(self, host: str = "127.0.0.1", point_port: int = 0, imu_port: int = 0):
+        """The receiver binds at once (port 0 = any free port: read ``ports``)."""
         self.terrain = TerrainPerception()
         self.odometry = LidarOdometry(OdometryConfig(), base_T_lidar(), on_scan=self.terrain.on_scan)
         self.receiver = LivoxReceiver(host, point_port, imu_port, on_frame=self.odometry.on_frame,
                                       on_imu=self.odometry.on_imu)
-        self.depth_source = depth
 
     @property
     def ports(self) -> tuple[int, int]:
         return self.receiver.point_address[1], self.receiver.imu_address[1]
 
     def start(self) -> None:
-        if self.depth_source is None:
-            raise RuntimeError("no depth source attached")
         self.receiver.start()
-        self.depth_source.start()
 
     def stop(self) -> None:
         self.receiver.stop()
-        self.depth_source.stop()
 
-    # PoseSource
     def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """(stamp_ns, position, quaternion wxyz) of the base in the odometry frame."""
         return self.odometry.latest()
 
-    # ExteroSource
     def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
         return self.terrain.height_scan(base_pos, base_yaw)
+
+    def health(self) -> dict:
+        return {"odometry": self.odometry.health(), "terrain": self.terrain.health(),
+                "receiver": dict(self.receiver.counters)}
+
+
+class _WithDepth:
+    depth_source: DepthSource | None
 
     def depth(self) -> tuple[int, np.ndarray] | None:
         return self.depth_source.latest()
 
+    def _start_depth(self) -> None:
+        if self.depth_source is None:
+            raise RuntimeError("no depth source attached")
+        self.depth_source.start()
+
+
+class LidarExteroception(_WithDepth):
+    label = "lidar_odometry"
+
+    def __init__(self, depth: DepthSource | None = None, host: str = "127.0.0.1", point_port: int = 0,
+                 imu_port: int = 0):
+        self.chain = LidarPerception(host, point_port, imu_port)
+        self.depth_source = depth
+
+    @property
+    def ports(self) -> tuple[int, int]:
+        return self.chain.ports
+
+    def start(self) -> None:
+        self._start_depth()
+        self.chain.start()
+
+    def stop(self) -> None:
+        self.chain.stop()
+        self.depth_source.stop()
+
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        return self.chain.latest()
+
+    def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
+        return self.chain.height_scan(base_pos, base_yaw)
+
     def health(self) -> dict:
-        return {"odometry": self.odometry.health(), "terrain": self.terrain.health(),
-                "receiver": dict(self.receiver.counters), "depth": self.depth_source.health().__dict__}
+        return {**self.chain.health(), "depth": self.depth_source.health().__dict__}
+
+
+class RemoteExteroception(_WithDepth):
+    """The perception service's outputs. Its height scan is sampled at the service's own latest pose,
+    the same pose this object serves, so the ``base_pos``/``base_yaw`` arguments are not needed."""
+
+    label = "lidar_odometry (perception service)"
+
+    def __init__(self, session: zenoh.Session, keys: Keys, depth: DepthSource | None = None):
+        self._pose = LatestSubscriber(session, keys.odometry_pose, wire.MsgType.POSE, "perception pose")
+        self._scan = LatestSubscriber(session, keys.height_scan, wire.MsgType.HEIGHT_SCAN, "height scan")
+        self._status_decoder = wire.Decoder("perception status", wire.MsgType.STATUS)
+        self.session, self.keys, self.depth_source = session, keys, depth
+        self._status: dict = {"ok": False, "flags": ["no_status"]}
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        self._start_depth()
+        self._pose.start()
+        self._scan.start()
+        self._status_sub = self.session.declare_subscriber(self.keys.perception_status, self._on_status)
+
+    def stop(self) -> None:
+        self._pose.stop()
+        self._scan.stop()
+        self._status_sub.undeclare()
+        self.depth_source.stop()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        out = self._status_decoder(sample.payload.to_bytes())
+        if out is not None:
+            with self._lock:
+                self._status = out[1].body
+
+    def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        m = self._pose.latest_message()
+        return None if m is None else (m[0], m[2].pos, m[2].quat)
+
+    def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
+        m = self._scan.latest_message()
+        return None if m is None else (m[0], m[2].scan)
+
+    def health(self) -> dict:
+        with self._lock:
+            status = json.loads(json.dumps(self._status))
+        rejected = {d.name: dict(d.rejected) for d in (self._pose.decoder, self._scan.decoder) if d.rejected}
+        return {**status, "rejected": rejected, "depth": self.depth_source.health().__dict__}

@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from runtime.config import RuntimeConfig
 from runtime.state_machine import Mode
@@ -166,17 +167,17 @@ def test_sd_notify_sequence_from_guidewalk_run(tmp_path):
     assert kinds.index("WATCHDOG") > kinds.index("READY")
 
 
-def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path):
-    """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see."""
+@pytest.mark.parametrize("perception", ["process", "inline"])
+def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
+    """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see,
+    with the LiDAR chain in its own process (the default, over zenoh) or inside the runtime."""
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--odometry", "lidar",
-                           "--duration", "8", "--out", str(out), "--no-status"], capture_output=True, text=True,
-                          timeout=120)
+                           "--perception", perception, "--duration", "8", "--out", str(out), "--no-status"],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     ext = s["exteroception"]
-    # perception shares the runtime process today: a GIL-bound registration can stall the loop past the
-    # joint-state max age and damp it (seen once in CI); the data path is what this test checks
     assert s["fell"] is False
     assert ext["health"]["terrain"]["scans"] > 40  # ~10 Hz frames for ~8 s
     # odometry and height scan are scored against ground truth but not bounded here: standing on flat ground
