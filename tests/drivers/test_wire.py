@@ -30,6 +30,8 @@ def _samples() -> list[wire.Message]:
         wire.GroundTruthMsg(1.5, np.array([1.0, 2.0, 0.86]), q, np.zeros(3), np.ones(3)),
         wire.DepthMsg(np.round(RNG.uniform(0.2, 5.0, (18, 32)), 3).astype(np.float32)),
         wire.JsonMsg(wire.MsgType.TELEOP_REQ, {"op": "goal", "x": 1.0, "y": 2.0, "yaw": 0.5}),
+        wire.PoseMsg(np.array([3.0, -1.0, 0.9]), np.array([np.cos(0.2), 0.0, 0.0, np.sin(0.2)])),
+        wire.HeightScanMsg(np.array([3.0, -1.0, 0.9]), 0.4, RNG.uniform(-1, 1, 187).astype(np.float32)),
     ]
 
 
@@ -116,3 +118,27 @@ def test_fuzz_truncated_and_bit_flipped_never_raise(data, pos, bit, truncate):
     dec = wire.Decoder("fuzz")
     dec(bytes(buf))
     assert dec.accepted + sum(dec.rejected.values()) == 1
+
+
+def test_height_scan_keeps_unknown_cells_and_rejects_bad_ones():
+    scan = np.full(187, np.nan, dtype=np.float32)
+    _, out = wire.decode(wire.encode(wire.HeightScanMsg(np.zeros(3), 0.0, scan), 1))
+    assert np.isnan(out.scan).all()  # unknown terrain travels as NaN; the contract's assemble fills it
+    scan[3] = np.inf
+    with pytest.raises(wire.WireError, match="infinite"):
+        wire.decode(wire.encode(wire.HeightScanMsg(np.zeros(3), 0.0, scan), 1))
+    good = wire.encode(wire.HeightScanMsg(np.zeros(3), 0.0, np.zeros(187, np.float32)), 1)
+    with pytest.raises(wire.WireError) as e:
+        wire.decode(good[:-4])
+    assert e.value.reason == "bad_length"
+    with pytest.raises(wire.WireError) as e:
+        wire.decode(wire.encode(wire.HeightScanMsg(np.array([np.nan, 0, 0]), 0.0, np.zeros(187, np.float32)), 1))
+    assert e.value.reason == "non_finite"
+
+
+def test_pose_rejects_non_unit_quaternion_and_far_positions():
+    with pytest.raises(wire.WireError, match="unit"):
+        wire.decode(wire.encode(wire.PoseMsg(np.zeros(3), np.array([1.0, 1.0, 0.0, 0.0])), 1))
+    with pytest.raises(wire.WireError) as e:
+        wire.decode(wire.encode(wire.PoseMsg(np.array([2e6, 0, 0]), np.array([1.0, 0, 0, 0])), 1))
+    assert e.value.reason == "out_of_range"
