@@ -125,6 +125,12 @@ class Run:
 
             extero = LidarExteroception()
             extra += ["--lidar-ports", *map(str, extero.ports), "--depth"]
+        elif args.odometry == "groundtruth" and policy is not None:
+            from runtime.exteroception import GroundTruthExteroception
+            from sim_hw.scenes import build_scene  # sim-only: the emulator's exact terrain
+
+            extero = GroundTruthExteroception(build_scene(args.scene, seed=args.seed))
+            extra += ["--depth"]
         elif args.odometry == "lidar":
             from runtime.exteroception import RemoteExteroception
             from runtime.perception_service import start_perception_service
@@ -149,13 +155,14 @@ class Run:
         self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
-        loop = ControlLoop(self.cfg, bus, imu, pose=extero or gt, extero=extero, policy=runner,
+        pose_src = extero if extero is not None and extero.provides_pose else gt
+        loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
                            recorder=self.recorder, on_event=self.event)
         self.extero = extero
         self.loop = loop
         teleop = self.start_teleop(loop, link.keys)
         try:
-            self.preflight(bus, imu, runner, extero or gt)
+            self.preflight(bus, imu, runner, pose_src)
             # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a
             # later full collection never walks it: GC pauses of ~100 ms otherwise stall every thread
             gc.collect()
@@ -310,6 +317,8 @@ class Run:
         from sim_hw.scenes import build_scene  # sim-only scoring
 
         out = {"health": self.extero.health()}
+        if not self.extero.provides_pose:
+            return out
         odo, truth = self.extero.latest(), self.gt.latest()
         if odo is not None and truth is not None:
             out["odometry_error_m"] = round(float(np.linalg.norm(odo[1][:2] - truth[1][:2])), 4)

@@ -45,6 +45,7 @@ class RuntimeConfig:
     goal_tolerance_m: float = 0.5
     goal_heading_tolerance_rad: float = 0.5
     default_time_budget_s: float = 30.0
+    budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> STAND
     torch_threads: int = 1
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
     can_rate_hz: float = 250.0  # CAN command/feedback cycle (Leju's SDK runs 250 Hz; see bench/can_bus.py)

@@ -297,6 +297,11 @@ class ControlLoop:
             self.set_goal(None)
             self.sm.request("stand", t, js.q, "goal reached")
             return None
+        if time_left < -self.cfg.budget_grace_s:
+            self.on_event("goal_timeout", {"distance": dist, "budget_s": goal.budget_s})
+            self.set_goal(None)
+            self.sm.request("stand", t, js.q, "time budget exhausted")
+            return None
         cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
         n = len(self.policy.contract.joint_names)
         action = self.policy.infer(pose_cmd=cmd, base_ang_vel=imu[2].gyro[None], projected_gravity=gravity[None],

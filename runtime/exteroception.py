@@ -1,6 +1,8 @@
 """The runtime's exteroception sources: the LiDAR chain's pose and height scan, and the depth stream.
 
 - ``LidarExteroception``: the chain (``LidarPerception``) inside this process;
+- ``GroundTruthExteroception`` (``--sim`` only): the height scan from the emulator scene's exact heights
+  at the pose the loop passes (the ground-truth pose), the depth from the emulated camera;
 - ``RemoteExteroception``: the chain in its own process (``runtime.perception_service``, the default),
   read over zenoh, so the registration's Python work never shares a GIL with the 50 Hz tick:
   the latest pose and height scan, each strictly decoded, with the service's health.
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -59,6 +62,7 @@ class LidarPerception:
 
 class _WithDepth:
     depth_source: DepthSource | None
+    provides_pose = True  # also the control loop's pose source
 
     def depth(self) -> tuple[int, np.ndarray] | None:
         return self.depth_source.latest()
@@ -97,6 +101,33 @@ class LidarExteroception(_WithDepth):
 
     def health(self) -> dict:
         return {**self.chain.health(), "depth": self.depth_source.health().__dict__}
+
+
+class GroundTruthExteroception(_WithDepth):
+    """Simulation only, labelled as such: what a perfect elevation map would give. ``scene`` is the
+    emulator's (``sim_hw.scenes.Scene``, imported by the sim-only caller)."""
+
+    label = "ground truth (emulator scene)"
+    provides_pose = False  # the loop's pose is the emulator's ground truth
+
+    def __init__(self, scene, depth: DepthSource | None = None):
+        from perception.height_scan import HeightScanGrid
+
+        self.scene, self.grid, self.depth_source = scene, HeightScanGrid(), depth
+
+    def start(self) -> None:
+        self._start_depth()
+
+    def stop(self) -> None:
+        self.depth_source.stop()
+
+    def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
+        pos = np.asarray(base_pos, dtype=np.float64)[None]
+        heights = self.grid.sample(self.scene.height_at, pos, np.array([base_yaw]))
+        return time.monotonic_ns(), self.grid.encode(pos[:, 2], heights)[0]
+
+    def health(self) -> dict:
+        return {"ok": True, "source": self.label, "depth": self.depth_source.health().__dict__}
 
 
 class RemoteExteroception(_WithDepth):

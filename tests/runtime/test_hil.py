@@ -185,3 +185,33 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
     # RMSE, so the issue's bounds are not met reliably yet (see bench/perception.py); the data path must work
     assert np.isfinite(ext["odometry_error_m"]) and np.isfinite(ext["height_scan_rmse_m"])
     assert ext["health"]["depth"]["counters"]["decoded"] > 100  # ~30 Hz depth over zenoh
+
+
+def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path):
+    """WALK with an exported policy (a zero-action fixture: it holds the default pose at the hold gains the
+    contract carries): observations from the ground-truth pose, scene heights and the emulated depth camera,
+    inference every tick, then STAND once the goal's time budget (plus grace) is spent."""
+    from drivers.robot import ROBOT
+    from policy.contract import DEFAULT_CONTRACT
+    from policy.export import export_policy
+    from policy.networks import StudentNet
+
+    torch = pytest.importorskip("torch")
+    net = StudentNet()
+    with torch.no_grad():
+        net.mlp[-1].weight.zero_()
+        net.mlp[-1].bias.zero_()
+    contract = DEFAULT_CONTRACT.with_gains(ROBOT.hold_kp, ROBOT.hold_kd)
+    policy = export_policy(net, tmp_path / "zero.pt", contract, provenance={"what": "zero-action test fixture"})
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--policy", str(policy),
+                           "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    events = json.loads((out / "events.json").read_text())
+    walk = [e for e in events if e["kind"] == "request" and e["op"] == "walk"]
+    assert walk and walk[0]["accepted"], events
+    assert any(e["kind"] == "goal_timeout" for e in events), [e["kind"] for e in events]
+    assert s["fell"] is False and s["inference_ms"]["p50"] is not None
+    assert s["exteroception"]["health"]["depth"]["counters"]["decoded"] > 30
