@@ -66,6 +66,9 @@ class PolicyContract:
     depth: DepthTransform = field(default_factory=DepthTransform)
     goal_range_m: float = 20.0  # pose commands farther than this are rejected
     time_budget_s: tuple[float, float] = (2.0, 60.0)
+    # default time budget of a goal at distance d, as in training: d / nominal speed + margin, clipped
+    nominal_speed_m_s: float = 0.5
+    budget_margin_s: float = 4.0
     quaternion: str = "wxyz"  # MuJoCo convention, everywhere
 
     @property
@@ -133,6 +136,10 @@ class PolicyContract:
         """This contract with the PD gains a policy was trained with (they travel with the policy)."""
         return replace(self, kp=tuple(float(x) for x in kp[:NUM_POLICY_JOINTS]),
                        kd=tuple(float(x) for x in kd[:NUM_POLICY_JOINTS]))
+
+    def default_time_budget(self, distance_m: np.ndarray | float) -> np.ndarray | float:
+        """The time budget training gives a goal this far away (the runtime's default too)."""
+        return np.clip(np.asarray(distance_m) / self.nominal_speed_m_s + self.budget_margin_s, *self.time_budget_s)
 
     def targets(self, action: np.ndarray) -> np.ndarray:
         """Joint targets (policy joints) for an action."""

@@ -216,7 +216,7 @@ class Run:
             if req.op == "goal":
                 if loop.policy is None:
                     return False, "no trained policy installed: STAND only"
-                budget = req.time_budget_s or self.cfg.default_time_budget_s
+                budget = req.time_budget_s or self.default_budget(loop, req.x, req.y)
                 loop.set_goal(Goal(req.x, req.y, req.yaw, budget, time.monotonic()))
                 loop.request("walk", f"teleop goal from {req.client}")
                 return True, "goal set"
@@ -240,6 +240,13 @@ class Run:
         server.start()
         self.event("teleop_server", {"endpoint": self.teleop_endpoint})
         return server
+
+    def default_budget(self, loop: ControlLoop, x: float, y: float) -> float:
+        """The configured default, else the contract's training rule for the goal's current distance."""
+        if self.cfg.default_time_budget_s is not None:
+            return self.cfg.default_time_budget_s
+        pose = loop.state.pose
+        return float(loop.policy.contract.default_time_budget(np.hypot(x - pose[0], y - pose[1])))
 
     def preflight(self, bus, imu, runner, pose) -> None:
         deadline = time.monotonic() + 5.0
@@ -277,7 +284,7 @@ class Run:
                     harness_released = True
                     self.event("harness", {"released": True})
                 if goal and not walk_requested and harness_released and now - stand_since > 1.5:
-                    budget = args.time_budget or self.cfg.default_time_budget_s
+                    budget = args.time_budget or self.default_budget(loop, goal[0], goal[1])
                     loop.set_goal(Goal(*goal, budget_s=budget, t_set=now))
                     loop.request("walk", "goal from command line")
                     walk_requested = True

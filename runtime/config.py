@@ -44,7 +44,7 @@ class RuntimeConfig:
     blend_s: float = 0.5  # stand <-> walk target/gain blend
     goal_tolerance_m: float = 0.5
     goal_heading_tolerance_rad: float = 0.5
-    default_time_budget_s: float = 30.0
+    default_time_budget_s: float | None = None  # None: the policy contract's rule, as in training
     budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> STAND
     torch_threads: int = 1
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
@@ -60,6 +60,8 @@ class RuntimeConfig:
             raise ValueError("spin_us must be within one tick period")
         if not (0.5 <= self.standup_s <= 20.0) or not (0.05 <= self.blend_s <= 5.0):
             raise ValueError("standup_s in [0.5, 20], blend_s in [0.05, 5]")
+        if self.default_time_budget_s is not None and not (1.0 <= self.default_time_budget_s <= 600.0):
+            raise ValueError(f"default_time_budget_s {self.default_time_budget_s} outside [1, 600] (or null)")
         s = self.safety
         if not (0.1 <= s.max_tilt_rad <= 1.5) or s.overruns_to_damp < 1 or s.max_target_rate_rad_s <= 0:
             raise ValueError("safety: max_tilt_rad in [0.1, 1.5], overruns_to_damp >= 1, max_target_rate > 0")

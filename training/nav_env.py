@@ -47,8 +47,6 @@ class NavConfig:
     goal_ahead: tuple[float, float] = (4.5, 6.5)  # m along the tile
     goal_lateral: float = 1.0  # m, half-range
     spawn_yaw: float = 0.5  # rad, half-range of the initial heading
-    nominal_speed: float = 0.5  # m/s: time budget = distance / nominal_speed + budget_margin_s
-    budget_margin_s: float = 4.0
     guidance_every: int = 5  # DWA at 10 Hz
     depth_every: int = 5  # depth refresh at 10 Hz
     scan_noise_m: float = 0.02  # per-point height noise of the student's scan
@@ -175,8 +173,7 @@ class KuavoNavEnv(KuavoLocoEnv):
         goal_xy = origin + np.stack([rng.uniform(*cfg.goal_ahead, k), rng.uniform(-cfg.goal_lateral, cfg.goal_lateral, k)], 1)
         self.goal[ids] = np.concatenate([goal_xy, rng.uniform(-math.pi, math.pi, (k, 1))], 1)
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
-        lo, hi = self.contract.time_budget_s
-        budget = np.clip(dist / cfg.nominal_speed + cfg.budget_margin_s, lo, hi)
+        budget = self.contract.default_time_budget(dist)
         self.budget_steps[ids] = np.round(budget / self.cfg.policy_dt).astype(np.int64)
         self.scan_bias[ids] = rng.uniform(-cfg.scan_bias_m, cfg.scan_bias_m, k)
         self.min_obstacle_distance[ids] = np.inf
