@@ -43,8 +43,8 @@ def level_params(kind: str, level: int, levels: int, tile_width: float) -> dict:
         return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level
         half = tile_width / 2 - 0.3
-        n = 1 + round(3 * d)
-        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.7, seed=level)
+        n = 1 + round(2 * d)
+        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.6, seed=level)
     if kind == "beam":
         return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
     return {}
