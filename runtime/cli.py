@@ -102,10 +102,8 @@ class Run:
         log.info("%s %s", kind, data)
 
     async def main(self) -> int:
-        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu
         from runtime.policy_runner import PolicyRunner
         from runtime.recorder import FlightRecorder
-        from runtime.sim_link import start_emulator
         from runtime.systemd import SdNotifier, WatchdogPinger
 
         args = self.args
@@ -117,6 +115,52 @@ class Run:
         # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
         self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
         self.teleop_session = open_session(listen=[self.teleop_endpoint])
+        bus, imu, extero, pose_src, parts, keys = self.open_sim(policy) if args.sim else self.open_robot()
+        # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a later
+        # full collection never walks it. Before the drivers start: a collection this size holds the GIL
+        # ~100 ms, longer than the CAN motors' 50 ms command timeout
+        gc.collect()
+        gc.freeze()
+        try:
+            for part in parts:
+                part.start()
+        except (OSError, RuntimeError) as e:
+            self.close_io(parts)
+            raise SystemExit(f"guidewalk-run: a driver did not start: {e}") from None
+        args.out.mkdir(parents=True, exist_ok=True)
+        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
+        self.notifier = SdNotifier()
+        self.pinger = WatchdogPinger(self.notifier)
+        loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
+                           recorder=self.recorder, on_event=self.event)
+        self.extero = extero
+        self.loop = loop
+        teleop = self.start_teleop(loop, keys)
+        try:
+            self.preflight(bus, imu, runner, pose_src)
+            loop.start()
+            self.notifier.ready()
+            self.t0 = time.monotonic()  # --duration and the trajectory clock count from arming
+            loop.request("stand", "boot")
+            return await self.supervise(loop, goal)
+        finally:
+            self.notifier.stopping()
+            loop.request("damp", "shutdown")
+            await asyncio.sleep(0.1)
+            loop.stop()
+            self.recorder.close()
+            self.write_run_folder(loop)
+            self.notifier.close()
+            teleop.stop()
+            self.teleop_session.close()
+            self.close_io(parts)
+
+    def open_sim(self, policy):
+        """The emulator child (or --connect) and the sim-side sources; sets ``link`` and ``gt``."""
+        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu
+        from runtime.sim_link import start_emulator
+
+        args = self.args
         extra = ["--can-port", "0"] if args.bus == "can" else []
         extero = None
         self.perception = None
@@ -149,44 +193,27 @@ class Run:
 
             extero.depth_source = ZenohDepthSource(link.session, link.keys)
             parts.append(extero)
-        for part in parts:
-            part.start()
-        args.out.mkdir(parents=True, exist_ok=True)
-        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
-        self.notifier = SdNotifier()
-        self.pinger = WatchdogPinger(self.notifier)
         pose_src = extero if extero is not None and extero.provides_pose else gt
-        loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
-                           recorder=self.recorder, on_event=self.event)
-        self.extero = extero
-        self.loop = loop
-        teleop = self.start_teleop(loop, link.keys)
-        try:
-            self.preflight(bus, imu, runner, pose_src)
-            # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a
-            # later full collection never walks it: GC pauses of ~100 ms otherwise stall every thread
-            gc.collect()
-            gc.freeze()
-            loop.start()
-            self.notifier.ready()
-            self.t0 = time.monotonic()  # --duration and the trajectory clock count from arming
-            loop.request("stand", "boot")
-            return await self.supervise(loop, goal)
-        finally:
-            self.notifier.stopping()
-            loop.request("damp", "shutdown")
-            await asyncio.sleep(0.1)
-            loop.stop()
-            self.recorder.close()
-            self.write_run_folder(loop)
-            self.notifier.close()
-            teleop.stop()
-            self.teleop_session.close()
-            for part in parts:
+        self.closers = [link.close] + ([self.perception.close] if self.perception is not None else [])
+        return bus, imu, extero, pose_src, parts, link.keys
+
+    def open_robot(self):
+        """The robot's drivers from the config's ``io`` section (no emulator, no ground truth)."""
+        from runtime.robot_io import open_robot_io
+
+        io = open_robot_io(self.cfg.io, self.cfg.can_rate_hz, self.event)
+        self.link = self.gt = self.perception = None
+        self.closers = io.closers
+        return io.bus, io.imu, io.extero, io.extero, io.parts, io.keys
+
+    def close_io(self, parts) -> None:
+        for part in parts:
+            try:
                 part.stop()
-            link.close()
-            if self.perception is not None:
-                self.perception.close()
+            except Exception:  # a driver that never started may not stop cleanly: keep closing the rest
+                log.debug("stopping %s failed", type(part).__name__, exc_info=True)
+        for close in self.closers:
+            close()
 
     def joint_bus(self, link):
         from drivers.zenoh_bus import ZenohJointBus
@@ -272,13 +299,16 @@ class Run:
         while not stop.is_set():
             st = loop.state
             now = time.monotonic()
-            truth = self.gt.latest()  # the run folder scores ground truth, whatever the runtime's pose source
+            # the run folder scores ground truth in --sim, whatever the runtime's pose source; odometry on the robot
+            truth = (self.gt or loop.pose_src).latest()
             if truth is not None:
                 from runtime.control import quat_gravity_yaw
 
                 self.trajectory.append((now - self.t0, float(truth[1][0]), float(truth[1][1]), quat_gravity_yaw(truth[2])[1]))
             if st.mode == Mode.STAND.value:
                 stand_since = stand_since or now
+                if not harness_released and self.link is None:
+                    harness_released = True  # the robot has no emulator harness
                 if not harness_released and now - stand_since > 0.5:
                     self.link.control("release_harness")
                     harness_released = True
@@ -324,7 +354,7 @@ class Run:
         from sim_hw.scenes import build_scene  # sim-only scoring
 
         out = {"health": self.extero.health()}
-        if not self.extero.provides_pose:
+        if not self.extero.provides_pose or self.gt is None:
             return out
         odo, truth = self.extero.latest(), self.gt.latest()
         if odo is not None and truth is not None:
@@ -430,11 +460,13 @@ def main(argv: list[str] | None = None) -> int:
         print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config /etc/guidewalk/runtime.json",
                           user=None, fifo_priority=80, cpu_affinity="2-3"))
         return 0
-    if not args.sim:
-        print("guidewalk-run: the robot drivers (CAN joint bus, Livox, depth camera) are not wired into the "
-              "runtime yet; use --sim", file=sys.stderr)
-        return 2
-    return asyncio.run(Run(args, cfg).main())
+    try:
+        return asyncio.run(Run(args, cfg).main())
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from runtime.robot_io import RobotIOConfig
+
 WatchdogAction = Literal["hold", "stop_walking", "damp"]
 
 
@@ -52,6 +54,7 @@ class RuntimeConfig:
     cpu_affinity: list[int] | None = None
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     watchdogs: WatchdogConfig = field(default_factory=WatchdogConfig)
+    io: RobotIOConfig = field(default_factory=RobotIOConfig)  # the robot's drivers (without --sim)
 
     def validate(self) -> None:
         if not (10.0 <= self.rate_hz <= 500.0):
@@ -65,6 +68,7 @@ class RuntimeConfig:
         s = self.safety
         if not (0.1 <= s.max_tilt_rad <= 1.5) or s.overruns_to_damp < 1 or s.max_target_rate_rad_s <= 0:
             raise ValueError("safety: max_tilt_rad in [0.1, 1.5], overruns_to_damp >= 1, max_target_rate > 0")
+        self.io.validate()
         for f in fields(self.watchdogs):
             w: InputWatchdog = getattr(self.watchdogs, f.name)
             if w.action not in ("hold", "stop_walking", "damp") or not (1.0 <= w.max_age_ms <= 1e7):

@@ -42,6 +42,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lidar-ports", type=int, nargs=2, metavar=("POINTS", "IMU"), default=None,
                    help="emulate the MID-360: Livox SDK2 UDP packets to 127.0.0.1 on these ports (e.g. 56301 56401)")
     p.add_argument("--depth", action="store_true", help="render and publish the head depth camera (30 Hz)")
+    p.add_argument("--xsens-pty", action="store_true",
+                   help="also stream the IMU as an Xsens MTi on a pseudo-terminal (its path is in the status reply)")
     p.add_argument("--lidar-rate", type=float, default=20000.0, help="emulated LiDAR points per second")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process dies (set by guidewalk-run for its child emulator)")
@@ -62,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = EmulatorConfig(scene=args.scene, seed=args.seed, clock=args.clock, speed=args.speed,
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
                          lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
-                         depth_camera=args.depth,
+                         depth_camera=args.depth, xsens_pty=args.xsens_pty,
                          endpoint=args.endpoint,
                          prefix=args.prefix, faults=faults)
     try:

@@ -76,6 +76,7 @@ class EmulatorConfig:
     lidar_ports: tuple[int, int] | None = None  # emulated MID-360: (point, IMU) UDP ports on 127.0.0.1
     lidar_point_rate: float = 20000.0  # points/s (native 200k; 20k keeps the 1 kHz loop real time here)
     depth_camera: bool = False  # render the head depth camera (320x180 at 30 Hz) and publish it on zenoh
+    xsens_pty: bool = False  # also stream the IMU as an Xsens MTi (MTData2 at 400 Hz) on a pseudo-terminal
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
@@ -156,6 +157,11 @@ class HardwareEmulator:
 
             sender = LivoxUdpSender("127.0.0.1", *cfg.lidar_ports)
             self.lidar = Mid360Emulator(sender, point_rate=cfg.lidar_point_rate, imu_rate_hz=200)
+        self.xsens = None
+        if cfg.xsens_pty:
+            from sim_hw.xsens_pty import XsensPty
+
+            self.xsens = XsensPty()
         self.can_bank = self.can_server = None
         if cfg.can_port is not None:
             from sim_hw.can_motors import CanMotorBank, SocketcandServer
@@ -205,6 +211,8 @@ class HardwareEmulator:
             t.join(timeout=2.0)
         if self.can_server is not None:
             self.can_server.stop()
+        if self.xsens is not None:
+            self.xsens.close()
         if self._session is not None:
             self._sub.undeclare()
             self._queryable.undeclare()
@@ -272,6 +280,9 @@ class HardwareEmulator:
         if k % self._every["imu"] == 0:
             i = self.sim.imu()
             self._emit("imu", wire.ImuMsg(i.gyro, i.acc, i.quat), now)
+        if self.xsens is not None and self.xsens.due(k):
+            i = self.sim.imu()
+            self.xsens.emit(i.quat, i.gyro, i.acc, k)
         if self.lidar is not None:
             self._lidar_step(k)
         if k % self._every["gt"] == 0:
@@ -403,7 +414,8 @@ class HardwareEmulator:
                    "damping": self.sim.drives.damping, "counters": dict(self.stats.counters),
                    "bad_commands": dict(self._cmd_decoder.rejected), "faults": asdict(self.faults),
                    "fallen": self.sim.fallen(),
-                   "can_port": None if self.can_server is None else self.can_server.port}
+                   "can_port": None if self.can_server is None else self.can_server.port,
+                   "xsens_device": None if self.xsens is None else self.xsens.device}
             if req.get("qpos"):
                 out["qpos"] = self._on_physics_thread(lambda: self.sim.data.qpos.tolist())
             return out

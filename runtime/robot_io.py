@@ -1,0 +1,129 @@
+"""The robot's I/O for ``guidewalk-run`` without ``--sim``: which driver serves each input and output,
+from the ``io`` section of the runtime config file, validated before anything opens.
+
+Drivers: CAN joint bus (python-can; ``socketcan`` on the robot), Xsens MTi IMU on a serial port,
+MID-360 through the perception service (or inline), Orbbec depth camera. The legs and shoulder
+pitch sit on EtherCAT on the Kuavo 4 Pro and no EtherCAT backend exists yet: unless a stand-in is
+configured (``ethercat: "zenoh"``, a bench or emulator link), the runtime refuses to start and names
+the joints it cannot drive. The stand-ins (``zenoh`` for EtherCAT, IMU and depth) exist so the whole
+robot path runs against ``guidewalk-sim-hw`` on one machine; on the robot they stay off.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from drivers.robot import ROBOT, RobotDescription
+
+_IFACES = ("socketcan", "socketcand", "virtual")
+
+
+@dataclass
+class RobotIOConfig:
+    can_channels: list[dict[str, Any]] = field(default_factory=lambda: [
+        {"name": "can0", "interface": "socketcan", "channel": "can0", "fd": True}])
+    ethercat: str = "none"  # "none" (no backend: refuse to start) | "zenoh" (stand-in link at zenoh_endpoint)
+    imu: str = "xsens"  # "xsens" | "zenoh" (stand-in)
+    imu_device: str = "/dev/ttyUSB0"
+    imu_baud: int = 2000000
+    lidar_host: str = "127.0.0.1"  # the host-side address the MID-360 sends to (robot: e.g. 192.168.1.50)
+    lidar_point_port: int = 56301
+    lidar_imu_port: int = 56401
+    perception: str = "process"  # "process" | "inline"
+    depth: str = "orbbec"  # "orbbec" | "zenoh" (stand-in)
+    zenoh_endpoint: str = "tcp/127.0.0.1:7450"  # the stand-ins' link (an emulator or a bench bridge)
+    prefix: str = "guidewalk"
+
+    def validate(self) -> None:
+        for key, value, allowed in (("ethercat", self.ethercat, ("none", "zenoh")), ("imu", self.imu, ("xsens", "zenoh")),
+                                    ("perception", self.perception, ("process", "inline")),
+                                    ("depth", self.depth, ("orbbec", "zenoh"))):
+            if value not in allowed:
+                raise ValueError(f"io.{key} must be one of {allowed}, got {value!r}")
+        if not isinstance(self.can_channels, list) or not self.can_channels:
+            raise ValueError("io.can_channels must be a non-empty list of channel objects")
+        for i, ch in enumerate(self.can_channels):
+            if not isinstance(ch, dict) or not {"name", "interface", "channel"} <= set(ch):
+                raise ValueError(f"io.can_channels[{i}] needs name, interface and channel")
+            unknown = set(ch) - {"name", "interface", "channel", "fd", "options"}
+            if unknown:
+                raise ValueError(f"io.can_channels[{i}]: unknown keys {sorted(unknown)}")
+            if ch["interface"] not in _IFACES:
+                raise ValueError(f"io.can_channels[{i}].interface must be one of {_IFACES} (never udp_multicast)")
+        for key in ("lidar_point_port", "lidar_imu_port"):
+            if not 1 <= getattr(self, key) <= 65535:
+                raise ValueError(f"io.{key} must be a UDP port in [1, 65535]")
+
+    def undrivable(self, robot: RobotDescription = ROBOT) -> list[str]:
+        """Joints no configured backend can drive (empty when every joint has one)."""
+        if self.ethercat != "none":
+            return []
+        return [robot.joint_names[i] for i in robot.joints_on("ethercat")]
+
+
+@dataclass
+class RobotIO:
+    bus: Any
+    imu: Any
+    extero: Any
+    parts: list
+    closers: list[Callable[[], None]]
+    keys: Any
+
+
+def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[str, dict], None]) -> RobotIO:
+    """Open every driver the config names (nothing started yet); raise SystemExit with the reason."""
+    from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
+    from drivers.joint_bus import CompositeJointBus
+    from drivers.zenoh_link import Keys, open_session
+
+    missing = cfg.undrivable()
+    if missing:
+        raise SystemExit("guidewalk-run: refusing to start: no EtherCAT backend exists, so these joints cannot be "
+                         f"driven: {', '.join(missing)} (io.ethercat is 'none'; the CAN bus drives the arm and head "
+                         "joints only)")
+    keys, closers, parts = Keys(cfg.prefix), [], []
+    session = None
+    if "zenoh" in (cfg.ethercat, cfg.imu, cfg.depth):
+        session = open_session(connect=[cfg.zenoh_endpoint])
+        closers.append(session.close)
+    channels = tuple(CanChannelConfig(ch["name"], ch["interface"], ch["channel"], bool(ch.get("fd", False)),
+                                      dict(ch.get("options", {}))) for ch in cfg.can_channels)
+    can_bus = CanJointBus(CanBusConfig(channels=channels, rate_hz=can_rate_hz))
+    buses = [can_bus]
+    if cfg.ethercat == "zenoh":
+        from drivers.zenoh_bus import ZenohJointBus
+
+        buses.insert(0, ZenohJointBus(session, keys, joint_indices=ROBOT.joints_on("ethercat")))
+    bus = buses[0] if len(buses) == 1 else CompositeJointBus(buses)
+    on_event("joint_bus", {"can": list(can_bus.joint_indices), "ethercat": cfg.ethercat})
+    if cfg.imu == "xsens":
+        from drivers.xsens import XsensImu
+
+        imu = XsensImu(cfg.imu_device, cfg.imu_baud)
+    else:
+        from drivers.zenoh_bus import ZenohImu
+
+        imu = ZenohImu(session, keys)
+    if cfg.depth == "orbbec":
+        from drivers.orbbec import OrbbecDepthSource
+
+        depth = OrbbecDepthSource()
+    else:
+        from drivers.depth_source import ZenohDepthSource
+
+        depth = ZenohDepthSource(session, keys)
+    if cfg.perception == "inline":
+        from runtime.exteroception import LidarExteroception
+
+        extero = LidarExteroception(depth, cfg.lidar_host, cfg.lidar_point_port, cfg.lidar_imu_port)
+    else:
+        from runtime.exteroception import RemoteExteroception
+        from runtime.perception_service import start_perception_service
+
+        service = start_perception_service(cfg.prefix, extra_args=[
+            "--host", cfg.lidar_host, "--point-port", str(cfg.lidar_point_port), "--imu-port", str(cfg.lidar_imu_port)])
+        closers.insert(0, service.close)
+        extero = RemoteExteroception(service.session, service.keys, depth)
+    parts += [bus, imu, extero]
+    return RobotIO(bus, imu, extero, parts, closers, keys)
