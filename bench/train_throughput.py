@@ -1,7 +1,8 @@
 """Training throughput on this machine, in one run:
-- raw physics of the CPU backend (mujoco.rollout, 2 threads): physics steps/s and policy steps/s;
+- raw physics of the CPU backend (mujoco.rollout, 2 threads): physics steps/s and policy steps/s, from
+  a standing robot (the cheapest contacts) and from the env's live states (walking, falling, resets);
 - the teacher env's full env-steps/s (observations, rewards, resets and PPO actor inference), as a
-  ratio to the raw policy-step figure (goal >= 0.5);
+  ratio to the live-state raw policy-step figure (goal >= 0.5);
 - the PPO(+AMP) update time per iteration of the cpu preset;
 - the student (navigation) env with ray-cast noisy depth, DWA at 10 Hz, composite-teacher labels and
   student inference: env-steps/s; and the time per policy update of DAgger (one minibatch) and of
@@ -61,13 +62,21 @@ def main() -> None:
             alg.process_env_step(obs, rew, dones, extras)
         full = steps * n / (time.perf_counter() - t0)
         alg.compute_returns(obs)
+    # raw physics again from the states the env is in now (stepping robots, falls, resets): the same
+    # contact load as the full steps above, so the ratio isolates the env's own overhead
+    live, live_control = env.state.copy(), np.repeat(env.targets[:, None, :], cfg.decimation, axis=1)
+    t0 = time.perf_counter()
+    for _ in range(args.steps):
+        be.step(live.copy(), live_control)
+    raw_live = args.steps * n * cfg.decimation / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     alg.update()
     update_s = time.perf_counter() - t0
-    policy_raw = raw / cfg.decimation
-    print(f"raw physics ({n} envs, nthread {cfg.nthread}): {raw:,.0f} physics steps/s = {policy_raw:,.0f} policy steps/s")
+    policy_raw, policy_live = raw / cfg.decimation, raw_live / cfg.decimation
+    print(f"raw physics ({n} envs, nthread {cfg.nthread}), standing: {raw:,.0f} physics steps/s = {policy_raw:,.0f} "
+          f"policy steps/s; from the env's live states: {raw_live:,.0f} = {policy_live:,.0f} policy steps/s")
     print(f"teacher env, full step incl. obs/rewards/resets/PPO inference: {full:,.0f} env-steps/s "
-          f"(ratio {full / policy_raw:.2f}, goal >= 0.5)")
+          f"(ratio {full / policy_live:.2f} to live-state physics, goal >= 0.5; {full / policy_raw:.2f} to standing)")
     print(f"PPO+AMP update per iteration (cpu preset, {n} x {steps} samples): {update_s:.2f} s")
     env.close()
     student = student_figures(args.student_envs)
@@ -76,7 +85,8 @@ def main() -> None:
     print(f"time per policy update: DAgger {student['dagger_update_s']:.3f} s, PPO+BC {student['ppo_bc_update_s']:.3f} s "
           f"(ratio {student['ppo_bc_update_s'] / student['dagger_update_s']:.1f}; paper 0.08 s vs 0.24 s)")
     print(json.dumps({"envs": n, "physics_steps_per_s": round(raw), "policy_steps_per_s_raw": round(policy_raw),
-                      "env_steps_per_s": round(full), "ratio": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
+                      "physics_steps_per_s_live": round(raw_live), "env_steps_per_s": round(full),
+                      "ratio": round(full / policy_live, 3), "ratio_to_standing": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
                       "student": {k: round(v, 4) for k, v in student.items()}}))
 
 
