@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import struct
 import threading
 import time
@@ -306,6 +307,24 @@ class HeightScanMsg:
         if np.isinf(scan).any():
             raise WireError("non_finite", "height scan has an infinite value (unknown cells are NaN)")
         return cls(pose[:3].copy(), float(pose[3]), scan.astype(np.float32))
+
+
+def json_safe(value: Any) -> Any:
+    """A JSON-ready copy of a health/status tree: numpy scalars and arrays to lists, non-finite floats
+    (which JSON cannot carry, and ``JsonMsg`` refuses) to null, other objects to their ``str``."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.generic):
+        return json_safe(value.item())
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [json_safe(v) for v in value]
+    return str(value)
 
 
 @dataclass

@@ -96,8 +96,7 @@ class PerceptionService:
             health = self.chain.health()
             ok = bool(health["odometry"].get("ok")) and bool(health["terrain"].get("ok"))
             body = {"ok": ok, **health, "published": dict(self.published)}
-            self._status_pub.put(wire.encode(wire.JsonMsg(wire.MsgType.STATUS, json.loads(json.dumps(body, default=str))),
-                                             self._seq.next()))
+            self._status_pub.put(wire.encode(wire.JsonMsg(wire.MsgType.STATUS, wire.json_safe(body)), self._seq.next()))
             self.published["status"] += 1
 
 

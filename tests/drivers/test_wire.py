@@ -142,3 +142,14 @@ def test_pose_rejects_non_unit_quaternion_and_far_positions():
     with pytest.raises(wire.WireError) as e:
         wire.decode(wire.encode(wire.PoseMsg(np.array([2e6, 0, 0]), np.array([1.0, 0, 0, 0])), 1))
     assert e.value.reason == "out_of_range"
+
+
+def test_json_safe_makes_health_trees_sendable():
+    body = {"sigma": float("inf"), "nan": np.float64("nan"), "arr": np.array([1.0, np.inf]), "n": np.int32(3),
+            "flags": ("a", "b"), "obj": object}
+    safe = wire.json_safe(body)
+    assert safe["sigma"] is None and safe["nan"] is None and safe["arr"] == [1.0, None] and safe["n"] == 3
+    _, out = wire.decode(wire.encode(wire.JsonMsg(wire.MsgType.STATUS, safe), 1))
+    assert out.body["flags"] == ["a", "b"]
+    with pytest.raises(ValueError):
+        wire.encode(wire.JsonMsg(wire.MsgType.STATUS, {"x": float("nan")}), 1)  # the raw tree is refused
