@@ -1,7 +1,8 @@
 """Stage 1: DAgger distillation of the composite teacher into the student (paper 3.4).
 
-Each round the student acts in the navigation env (the teacher acts in the first ``teacher_rounds``
-rounds, DAgger's beta = 1 start), the composite teacher labels every visited state
+Each round the student acts in the navigation env, mixed with the teacher as DAgger's beta schedule
+says (a fraction beta of the envs follows the teacher for the round; beta falls linearly from 1 to 0
+over ``teacher_rounds`` rounds), the composite teacher labels every visited state
 (``teacher_action``), the labelled tuples join an aggregated dataset, and the student is trained
 with MSE on actions over minibatches drawn from that whole dataset (a fixed number of steps per
 round, so a round's cost does not grow with the dataset).
@@ -33,7 +34,7 @@ STUDENT_GROUPS = ("proprio", "height_scan", "depth")
 class DAggerConfig:
     rounds: int = 200
     steps_per_round: int = 24  # per env
-    teacher_rounds: int = 1
+    teacher_rounds: int = 20  # beta: 1 at round 0, 0 from this round on
     updates_per_round: int = 8  # minibatch steps per round, drawn from the whole aggregated dataset
     batch_size: int = 1024
     learning_rate: float = 5e-4
@@ -88,14 +89,15 @@ class DAgger:
 
     def round(self) -> dict[str, float]:
         env, cfg = self.env, self.cfg
-        teacher_acts = self.round_index < cfg.teacher_rounds
+        beta = max(0.0, 1.0 - self.round_index / max(1, cfg.teacher_rounds))
+        teacher_envs = torch.as_tensor(self.dataset.rng.random(env.num_envs) < beta)[:, None]
         obs = env.get_observations()
         stats = {"success": [], "collision": []}
         self.student.eval()
         for _ in range(cfg.steps_per_round):
             self.dataset.add({k: obs[k] for k in (*STUDENT_GROUPS, "teacher_action")})
             with torch.inference_mode():
-                action = obs["teacher_action"] if teacher_acts else student_forward(self.student, obs)
+                action = torch.where(teacher_envs, obs["teacher_action"], student_forward(self.student, obs))
             obs, _, _, extras = env.step(action)
             log = extras.get("log", {})
             for k, key in (("success", "Nav/success"), ("collision", "Nav/collision")):
@@ -103,7 +105,7 @@ class DAgger:
                     stats[k].append(log[key])
         loss = self._fit()
         self.round_index += 1
-        return {"loss": loss, "teacher_acts": float(teacher_acts), "dataset": float(self.dataset.size),
+        return {"loss": loss, "beta": beta, "dataset": float(self.dataset.size),
                 **{k: float(np.mean(v)) if v else float("nan") for k, v in stats.items()}}
 
     def _fit(self) -> float:

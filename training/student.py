@@ -33,7 +33,8 @@ from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
 
 PRESETS: dict[str, dict] = {
-    "smoke": {"envs": 8, "levels": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2),
+    "smoke": {"envs": 8, "levels": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2,
+                                         teacher_rounds=1),
               "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2},
     "cpu": {"envs": 128, "levels": 3, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
             "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4},

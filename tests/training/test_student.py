@@ -99,7 +99,7 @@ def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_p
     assert prov["update_time_s"]["dagger_update_s"] > 0 and prov["update_time_s"]["ppo_update_s"] > 0
     assert (tmp_path / "run" / "stage1.pt").exists() and (tmp_path / "run" / "stage2.pt").exists()
     logged = [json.loads(line) for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
-    assert [r["teacher_acts"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
+    assert [r["beta"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
     assert logged[1]["dataset"] > logged[0]["dataset"]  # aggregated, not replaced
 
 
