@@ -17,6 +17,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
+from training.composite_teacher import TeacherCheckpoint
 from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config
 from training.terrain import TERRAIN_TYPES
@@ -25,10 +26,12 @@ from training.terrain import TERRAIN_TYPES
 def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100, level: int = 2, seed: int = 123,
                      episode_s: float = 10.0, nthread: int = 2) -> dict:
     torch.set_num_threads(1)
+    ckpt = TeacherCheckpoint.read(checkpoint)  # the physics it was trained with: residual origin, gain blend
     results = {}
     for t, kind in enumerate(tqdm(TERRAIN_TYPES, desc="eval-teacher", unit="terrain")):
         cfg = env_config(preset, seed + t, nthread)
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
+                      residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
                       dr=replace(cfg.dr, push_interval_s=1e9))
         cfg.commands = replace(cfg.commands, initial_vx_max=cfg.commands.vx[1], initial_wz_max=cfg.commands.wz[1],
                                resample_s=(1e9, 1e9), standing_fraction=0.0, vx=(0.2, cfg.commands.vx[1]))

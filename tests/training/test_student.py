@@ -155,3 +155,16 @@ def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
     assert (tmp_path / "eval" / "eval.md").read_text().startswith("| Method |")
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["name"] == "ours"
     assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000
+
+
+def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
+    from training.eval_teacher import run
+    from training.terrain import TERRAIN_TYPES
+
+    out = tmp_path / "eval_teacher.json"
+    results = run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out)
+    assert set(results) == set(TERRAIN_TYPES)
+    for r in results.values():
+        assert 0.0 <= r["fall_rate"] <= 1.0 and r["episodes"] == 2
+    assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
+    assert out.with_suffix(".md").read_text().startswith("| terrain |")
