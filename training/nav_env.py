@@ -46,7 +46,7 @@ class NavConfig:
         num_envs=128, amp=False, residual_reference=True, terrain=TerrainConfig(types=NAV_TERRAIN_TYPES, levels=3)))
     goal_ahead: tuple[float, float] = (4.5, 6.5)  # m along the tile
     goal_lateral: float = 1.0  # m, half-range
-    spawn_yaw: float = 0.5  # rad, half-range of the initial heading
+    spawn_yaw: float = math.pi  # rad, half-range of the initial heading (the paper: random headings)
     guidance_every: int = 5  # DWA at 10 Hz
     depth_every: int = 5  # depth refresh at 10 Hz
     scan_noise_m: float = 0.02  # per-point height noise of the student's scan
