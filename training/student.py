@@ -132,7 +132,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
         if ckpt.exists():
             dagger.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False))
         run_dagger(dagger, run.out, dagger_rounds or dcfg.rounds)
-        timings["dagger_update_s"] = sum(dagger.update_times) / max(1, len(dagger.update_times))
+        timings["dagger_minibatch_s"] = sum(dagger.update_times) / max(1, len(dagger.update_times))
         provenance["stage1_rounds"] = dagger.round_index
     if run.stage2:
         bc = 0.0 if run.ablation == "no_loco_teacher" else 0.2
@@ -153,13 +153,14 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
             runner.save(str(tmp))
             tmp.replace(ckpt)
         bar.close()
-        times = runner.alg.update_times
-        timings["ppo_update_s"] = sum(times) / max(1, len(times))
+        alg = runner.alg
+        per_update = sum(alg.update_times) / max(1, len(alg.update_times))
+        timings["ppo_bc_minibatch_s"] = per_update / (alg.num_learning_epochs * alg.num_mini_batches)
         provenance["stage2_iterations"] = runner.current_learning_iteration
         student = runner.alg.actor.student_net()
     env.close()
     provenance["wall_s"] = time.time() - t0
-    provenance["update_time_s"] = timings
+    provenance["update_time_s"] = timings  # per gradient step (one minibatch), the paper's 0.08 s vs 0.24 s
     contract = DEFAULT_CONTRACT.with_gains(*teacher.gains())
     path = export_policy(student, run.out / "student.pt", contract, provenance=provenance)
     (run.out / "provenance.json").write_text(json.dumps(provenance, indent=1))

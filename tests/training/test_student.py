@@ -96,7 +96,7 @@ def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_p
     policy = load_policy(path)  # the loader's contract check and golden pairs
     prov = policy.provenance
     assert prov["stage1_rounds"] == 2 and prov["stage2_iterations"] == 2
-    assert prov["update_time_s"]["dagger_update_s"] > 0 and prov["update_time_s"]["ppo_update_s"] > 0
+    assert prov["update_time_s"]["dagger_minibatch_s"] > 0 and prov["update_time_s"]["ppo_bc_minibatch_s"] > 0
     assert (tmp_path / "run" / "stage1.pt").exists() and (tmp_path / "run" / "stage2.pt").exists()
     logged = [json.loads(line) for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
     assert [r["beta"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
