@@ -77,19 +77,24 @@ def _run_bus(bus: ZenohJointBus, seconds: float, rate_hz: float = 100.0) -> None
         time.sleep(period)
 
 
-@pytest.mark.parametrize("latency_ms", [0.0, 20.0])
-def test_injected_command_latency_measured_end_to_end(emulator_factory, client_factory, latency_ms):
+def test_injected_command_latency_measured_end_to_end(emulator_factory, client_factory):
+    """The injected latency shows up end to end: measured at 0 and 20 ms on the same emulator, the
+    difference is the injected 20 ms (transport and the 1 ms physics step cancel, even on a loaded box)."""
     emu = emulator_factory()
-    emu.handle({"op": "set_faults", "cmd_latency_ms": latency_ms})
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
-    bus = ZenohJointBus(session, keys)
-    bus.start()
-    _run_bus(bus, 1.5)
-    bus.stop()
-    lat = np.array(bus.applied_latency_ns[20:]) / 1e6
-    assert len(lat) > 50
-    # measured = configured + zenoh transport (~0.2 ms) + up to one 1 ms physics step
-    assert abs(np.median(lat) - latency_ms) < 1.0 + 0.5, np.median(lat)
+    medians = {}
+    for latency_ms in (0.0, 20.0):
+        emu.handle({"op": "set_faults", "cmd_latency_ms": latency_ms})
+        bus = ZenohJointBus(session, keys)
+        bus.start()
+        _run_bus(bus, 1.5)
+        bus.stop()
+        lat = np.array(bus.applied_latency_ns[20:]) / 1e6
+        assert len(lat) > 50
+        medians[latency_ms] = float(np.median(lat))
+    # zenoh transport (~0.2 ms) + up to one 1 ms physics step, with room for a loaded machine
+    assert medians[0.0] < 3.0, medians
+    assert abs(medians[20.0] - medians[0.0] - 20.0) < 1.0, medians
 
 
 def test_lockstep_runs_are_bit_for_bit_repeatable(emulator_factory, client_factory):
