@@ -10,7 +10,7 @@ Both serve the control loop as its pose source and extero source; depth comes fr
 """
 from __future__ import annotations
 
-import json
+import copy
 import threading
 import time
 
@@ -172,6 +172,6 @@ class RemoteExteroception(_WithDepth):
 
     def health(self) -> dict:
         with self._lock:
-            status = json.loads(json.dumps(self._status))
+            status = copy.deepcopy(self._status)
         rejected = {d.name: dict(d.rejected) for d in (self._pose.decoder, self._scan.decoder) if d.rejected}
         return {**status, "rejected": rejected, "depth": self.depth_source.health().__dict__}

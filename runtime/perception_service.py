@@ -31,16 +31,10 @@ import zenoh
 
 from drivers import wire
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
+from runtime.control import quat_gravity_yaw
 from runtime.exteroception import LidarPerception
 
 log = logging.getLogger(__name__)
-
-
-def _yaw(quat) -> float:
-    import math
-
-    w, x, y, z = (float(v) for v in quat)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 class PerceptionService:
@@ -87,7 +81,7 @@ class PerceptionService:
             self._last_pose_stamp = stamp
             self._pose_pub.put(wire.encode(wire.PoseMsg(pos, quat), self._seq.next(), stamp))
             self.published["pose"] += 1
-            yaw = _yaw(quat)
+            yaw = quat_gravity_yaw(quat)[1]
             scan = self.chain.height_scan(pos, yaw)
             if scan is not None:
                 self._scan_pub.put(wire.encode(wire.HeightScanMsg(pos, yaw, scan[1]), self._seq.next(), scan[0]))

@@ -71,6 +71,7 @@ class EnvConfig:
     decimation: int = 4
     episode_s: float = 20.0
     action_scale: float = 0.25
+    spawn_yaw: float = 0.3  # rad, half-range of the heading at reset
     action_clip: float = 10.0
     arms_active: bool = False
     gait_period: float = 0.8
@@ -282,7 +283,7 @@ class KuavoLocoEnv(VecEnv):
             self.level[ids] = rng.integers(0, cfg.max_init_level + 1, n)
             self.tile_type[ids] = rng.integers(0, len(cfg.terrain.types), n)
         xy = self.terrain.origins[self.level[ids], self.tile_type[ids]] + rng.uniform(-0.3, 0.3, (n, 2))
-        yaw = rng.uniform(-0.3, 0.3, n)
+        yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, n)
         ground = self.terrain.scene.height_at(xy[:, 0], xy[:, 1])
         for j, i in enumerate(ids):
             qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01)
@@ -320,13 +321,15 @@ class KuavoLocoEnv(VecEnv):
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         cfg = self.cfg
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
+        origin = self.action_origin()
+        a = self._as_residual(a, origin)
         if not cfg.arms_active:
             a[:, ARMS] = 0.0
         self.last_last_actions[:] = self.last_actions
         self.last_actions[:] = self.actions
         self.actions[:] = a
         new_targets = self.targets.copy()
-        new_targets[:, :NUM_ACTIONS] = np.clip(self.action_origin() + cfg.action_scale * a, self.lower, self.upper)
+        new_targets[:, :NUM_ACTIONS] = np.clip(origin + cfg.action_scale * a, self.lower, self.upper)
         control = np.repeat(new_targets[:, None, :], cfg.decimation, axis=1)
         late = np.arange(cfg.decimation)[None, :] < self.latency[:, None]  # old targets during the latency
         control[late] = np.repeat(self.targets[:, None, :], cfg.decimation, axis=1)[late]
@@ -366,6 +369,10 @@ class KuavoLocoEnv(VecEnv):
         origin = np.tile(self.default_q, (self.num_envs, 1))
         origin[:, LEGS] = ref[:, LEGS]
         return origin
+
+    def _as_residual(self, actions: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """The actions ``step`` receives, relative to ``origin``: the teacher's own already are."""
+        return actions
 
     def full_actions(self, actions: np.ndarray) -> np.ndarray:
         """The contract's action (target = default + scale * action) for this step's teacher ``actions``

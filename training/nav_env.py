@@ -126,7 +126,7 @@ class KuavoNavEnv(KuavoLocoEnv):
         self._obs_calls = 0
         self._depth = None
         cfg.rewards.validate(NAV_REWARD_TERMS)
-        env_cfg = replace(cfg.env, rewards=cfg.rewards, amp=False)
+        env_cfg = replace(cfg.env, rewards=cfg.rewards, amp=False, spawn_yaw=cfg.spawn_yaw)
         super().__init__(env_cfg)
         self.dwa = DWA(cfg.dwa)
         self.raycaster = DepthRaycaster(self.base_model, contract)
@@ -166,10 +166,6 @@ class KuavoNavEnv(KuavoLocoEnv):
             return
         cfg, rng, k = self.nav, self.rng, len(ids)
         origin = self.terrain.origins[self.level[ids], self.tile_type[ids]]
-        yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, k)
-        for j, i in enumerate(ids):  # re-spawn with the navigation heading range
-            z = float(self.terrain.scene.height_at(self.spawn_xy[i, 0], self.spawn_xy[i, 1])) + 0.01
-            self.state[i, self.layout.qpos] = home_qpos(ROBOT, tuple(self.spawn_xy[i]), float(yaw[j]), z)
         goal_xy = origin + np.stack([rng.uniform(*cfg.goal_ahead, k), rng.uniform(-cfg.goal_lateral, cfg.goal_lateral, k)], 1)
         self.goal[ids] = np.concatenate([goal_xy, rng.uniform(-math.pi, math.pi, (k, 1))], 1)
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
@@ -199,13 +195,10 @@ class KuavoNavEnv(KuavoLocoEnv):
         return fallen | self.collided
 
     # --- stepping ---------------------------------------------------------------------------
-    def step(self, actions: torch.Tensor):
-        """Apply student actions (contract space): the teacher env's residual origin is removed first."""
-        a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -self.cfg.action_clip, self.cfg.action_clip)
-        self.student_action = a.copy()
-        residual = a - (self.action_origin() - self.default_q) / self.cfg.action_scale
-        out = super().step(torch.from_numpy(residual))
-        return out
+    def _as_residual(self, actions: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """Student actions are in contract space: the teacher env's residual origin is removed first."""
+        self.student_action = actions.copy()
+        return actions - (origin - self.default_q) / self.cfg.action_scale
 
     def _update_guidance(self) -> None:
         pose = np.stack([self.base_pos[:, 0], self.base_pos[:, 1], self.yaw], 1)

@@ -28,6 +28,7 @@ from policy.networks import HIDDEN, StudentNet
 from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.distill import DAgger, DAggerConfig, run_dagger
 from training.nav_env import KuavoNavEnv, NavConfig
+from training.teacher import atomic_save
 from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
 
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
@@ -149,9 +150,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
             runner.learn(n)
             runner.current_learning_iteration += 1
             bar.update(n)
-            tmp = run.out / "stage2.pt.tmp"
-            runner.save(str(tmp))
-            tmp.replace(ckpt)
+            atomic_save(runner, ckpt, {})
         bar.close()
         alg = runner.alg
         per_update = sum(alg.update_times) / max(1, len(alg.update_times))
