@@ -3,6 +3,7 @@
 The motors run in a separate process (``python -m sim_hw.can_motors``) behind the socketcand server;
 the bus talks to it through python-can's socketcand client over loopback TCP, as in simulation.
 Run from the repository root:  python bench/can_bus.py [--rates 500 1000] [--seconds 3] [--inprocess]
+It also prints the wire budget of the robot's own bus, which no emulator figure can exceed on hardware.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus  # noqa: E402
+from drivers.can.codec import frame_wire_time_s  # noqa: E402
 from drivers.joint_bus import JointCommand  # noqa: E402
 from drivers.robot import ROBOT  # noqa: E402
 from sim_hw.can_motors import SocketcandServer  # noqa: E402
@@ -73,6 +75,11 @@ def main() -> None:
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"{n} CAN motors, emulator in a {where}, python-can socketcand client over 127.0.0.1; "
           f"{os.cpu_count()} CPUs, load average {load}")
+    fd = CanChannelConfig.socketcan("can0")
+    wire = fd.cycle_wire_time_s(n)
+    print(f"the robot's wire (one CAN-FD bus, 1/2 Mbit/s; {frame_wire_time_s(1e6, 2e6) * 1e6:.1f} us a frame): "
+          f"{wire * 1e3:.2f} ms a cycle, at most {CanBusConfig().max_wire_load / wire:.0f} Hz at "
+          f"{100 * CanBusConfig().max_wire_load:.0f} % load; the emulator's TCP link has no wire limit")
     print(f"{'target Hz':>9} {'achieved Hz':>11} {'lost %':>7} {'late %':>7} {'overruns':>8} "
           f"{'req->fb p50/p99 us':>19} {'full cycle p50/p99 us':>22} {'health':>6}")
     for rate in args.rates:

@@ -382,6 +382,15 @@ class Run:
         return (f"{st.mode:7s} | t {time.monotonic() - self.t0:6.1f} s | pose ({x:5.2f}, {y:5.2f}, {yaw:5.2f}) | "
                 f"goal {goal} | tick p99 {p99} ms | overruns {s.overruns} | faults {len(st.faults)}")
 
+    @staticmethod
+    def bus_report(loop: ControlLoop) -> dict:
+        """The joint buses' counters (CAN: sent, lost, late, latency p50/p99) and last verdict."""
+        try:
+            h = loop.bus.health()
+        except Exception as e:  # a bus that died must not cost the run folder
+            return {"ok": False, "reason": f"health() failed: {e!r}"}
+        return {"ok": h.ok, "reason": h.reason, "counters": h.counters}
+
     def write_run_folder(self, loop: ControlLoop) -> None:
         out = self.args.out
         out.mkdir(parents=True, exist_ok=True)
@@ -394,7 +403,8 @@ class Run:
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
                    "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
-                   "exteroception": None if self.extero is None else self.extero_report()}
+                   "exteroception": None if self.extero is None else self.extero_report(),
+                   "joint_bus": self.bus_report(loop)}
         if self.args.sim and len(traj):
             from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene
 

@@ -45,11 +45,15 @@ class RobotIOConfig:
         for i, ch in enumerate(self.can_channels):
             if not isinstance(ch, dict) or not {"name", "interface", "channel"} <= set(ch):
                 raise ValueError(f"io.can_channels[{i}] needs name, interface and channel")
-            unknown = set(ch) - {"name", "interface", "channel", "fd", "options"}
+            unknown = set(ch) - {"name", "interface", "channel", "fd", "options", "bitrate", "data_bitrate"}
             if unknown:
                 raise ValueError(f"io.can_channels[{i}]: unknown keys {sorted(unknown)}")
             if ch["interface"] not in _IFACES:
                 raise ValueError(f"io.can_channels[{i}].interface must be one of {_IFACES} (never udp_multicast)")
+            for key in ("bitrate", "data_bitrate"):
+                rate = ch.get(key)
+                if rate is not None and (not isinstance(rate, (int, float)) or not 1e4 <= rate <= 8e6):
+                    raise ValueError(f"io.can_channels[{i}].{key} must be a bit rate in [1e4, 8e6] bit/s or null")
         for key in ("lidar_point_port", "lidar_imu_port"):
             if not 1 <= getattr(self, key) <= 65535:
                 raise ValueError(f"io.{key} must be a UDP port in [1, 65535]")
@@ -71,9 +75,21 @@ class RobotIO:
     keys: Any
 
 
+
+def _can_channel(ch: dict[str, Any]) -> "CanChannelConfig":
+    """A channel of the config; a real bus (socketcan) defaults to the LLD's 1 Mbit/s (2 Mbit/s FD data)."""
+    from drivers.can.bus_manager import CanChannelConfig
+
+    fd = bool(ch.get("fd", False))
+    wire = ch["interface"] == "socketcan"
+    return CanChannelConfig(ch["name"], ch["interface"], ch["channel"], fd, dict(ch.get("options", {})),
+                            ch.get("bitrate", 1e6 if wire else None),
+                            ch.get("data_bitrate", 2e6 if wire and fd else None))
+
+
 def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[str, dict], None]) -> RobotIO:
     """Open every driver the config names (nothing started yet); raise SystemExit with the reason."""
-    from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
+    from drivers.can.bus_manager import CanBusConfig, CanJointBus
     from drivers.joint_bus import CompositeJointBus
     from drivers.zenoh_link import Keys, open_session
 
@@ -87,8 +103,7 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
     if "zenoh" in (cfg.ethercat, cfg.imu, cfg.depth):
         session = open_session(connect=[cfg.zenoh_endpoint])
         closers.append(session.close)
-    channels = tuple(CanChannelConfig(ch["name"], ch["interface"], ch["channel"], bool(ch.get("fd", False)),
-                                      dict(ch.get("options", {}))) for ch in cfg.can_channels)
+    channels = tuple(_can_channel(ch) for ch in cfg.can_channels)
     can_bus = CanJointBus(CanBusConfig(channels=channels, rate_hz=can_rate_hz))
     buses = [can_bus]
     if cfg.ethercat == "zenoh":

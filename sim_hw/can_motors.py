@@ -179,22 +179,30 @@ class CanMotorBank:
     # --- the bus side ------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> list[can.Message]:
         """The frames the motors put on the bus in answer to ``msg`` (zero or one)."""
+        return self.handle_many([msg])
+
+    def handle_many(self, msgs: list[can.Message]) -> list[can.Message]:
+        """The motors' answers to ``msgs`` in bus order, under one lock (the server's hot path)."""
+        out = []
         with self._lock:
-            self.counters["frames_in"] += 1
-            try:
-                motor_id, payload = decode_command(msg, self.ranges)
-            except CanDecodeError as e:
-                self.counters["rejected"] += 1
-                self.rejected_reasons[e.reason] = self.rejected_reasons.get(e.reason, 0) + 1
-                return []
-            motor = self.motors[motor_id]
-            if motor.silent or self._lost():
-                return []
-            fb = motor.receive(payload, self._clock())
-            if self._lost():
-                return []
-            self.counters["frames_out"] += 1
-            return [encode_feedback(fb, self.ranges).message(fd=msg.is_fd)]
+            now = self._clock()
+            for msg in msgs:
+                self.counters["frames_in"] += 1
+                try:
+                    motor_id, payload = decode_command(msg, self.ranges)
+                except CanDecodeError as e:
+                    self.counters["rejected"] += 1
+                    self.rejected_reasons[e.reason] = self.rejected_reasons.get(e.reason, 0) + 1
+                    continue
+                motor = self.motors[motor_id]
+                if motor.silent or self._lost():
+                    continue
+                fb = motor.receive(payload, now)
+                if self._lost():
+                    continue
+                self.counters["frames_out"] += 1
+                out.append(encode_feedback(fb, self.ranges).message(fd=msg.is_fd))
+        return out
 
     def _lost(self) -> bool:
         if self._drop_fraction > 0.0 and self._rng.random() < self._drop_fraction:
@@ -400,7 +408,7 @@ class SocketcandServer:
 
     def inject(self, msg: can.Message) -> None:
         """Put a frame on the bus as another node would (tests, tools)."""
-        self._on_bus(msg, sender=None)
+        self._on_bus([msg], sender=None)
 
     def _count(self, key: str, n: int = 1) -> None:
         with self._lock:
@@ -451,24 +459,45 @@ class SocketcandServer:
 
     # --- commands ----------------------------------------------------------------------------
     def _commands(self, client: _Client, buf: str) -> str:
-        """Run every complete "< .. >" command in ``buf``; return the unfinished rest."""
+        """Run every complete "< .. >" command in ``buf``; return the unfinished rest.
+
+        Consecutive ``send`` frames go onto the bus as one batch, so a client that writes a whole
+        cycle of frames gets its replies in one write instead of one wake-up per frame.
+        """
+        frames: list[can.Message] = []
+        rest = ""
         while not client.closing:
             start = buf.find("<")
             if start < 0:
                 if buf.strip():
                     self._count("bad_commands")
-                return ""
+                break
             end = buf.find(">", start)
             if end < 0:
                 if len(buf) - start > MAX_COMMAND_CHARS:
                     self._count("bad_commands")
-                    return ""
-                return buf[start:]
+                else:
+                    rest = buf[start:]
+                break
             if buf[:start].strip():
                 self._count("bad_commands")
-            self._command(client, buf[start + 1:end].split())
+            tokens = buf[start + 1:end].split()
             buf = buf[end + 1:]
-        return ""
+            if client.state == "raw" and tokens and tokens[0] == "send":
+                self._count("commands")
+                client.raw_ready_at = min(client.raw_ready_at, time.monotonic())
+                try:
+                    frames.append(parse_send(tokens))
+                except ValueError:
+                    self._count("bad_commands")
+                continue
+            if frames:
+                self._on_bus(frames, sender=client)
+                frames = []
+            self._command(client, tokens)
+        if frames:
+            self._on_bus(frames, sender=client)
+        return rest
 
     def _command(self, client: _Client, tokens: list[str]) -> None:
         self._count("commands")
@@ -497,20 +526,20 @@ class SocketcandServer:
             except ValueError:
                 self._count("bad_commands")
                 return
-            self._on_bus(msg, sender=client)
+            self._on_bus([msg], sender=client)
         else:
             self._count("bad_commands")
             client.queue(b"< error unknown command >")
 
     # --- the bus -----------------------------------------------------------------------------
-    def _on_bus(self, msg: can.Message, sender: _Client | None) -> None:
+    def _on_bus(self, msgs: list[can.Message], sender: _Client | None) -> None:
         with self._lock:
-            self.counters["frames_in"] += 1
+            self.counters["frames_in"] += len(msgs)
             if self._bus_off:
-                self.counters["bus_off_dropped"] += 1
+                self.counters["bus_off_dropped"] += len(msgs)
                 return
-        self._deliver([msg], sender=sender, include_sender=False)
-        self._deliver(self.motors.handle(msg), sender=sender)
+        self._deliver(msgs, sender=sender, include_sender=False)
+        self._deliver(self.motors.handle_many(msgs), sender=sender)
 
     def _deliver(self, msgs: list[can.Message], sender: _Client | None, include_sender: bool = True) -> None:
         """Queue frames for every raw-mode client; the sender's own thread writes its socket itself."""

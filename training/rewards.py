@@ -25,7 +25,7 @@ N = 26
 
 def _tracking_lin_vel(e: "KuavoLocoEnv", _t) -> np.ndarray:
     err = (e.base_lin_vel[:, 0] - e.commands[:, 0]) ** 2 + e.base_lin_vel[:, 1] ** 2
-    return np.exp(-err / 0.25)
+    return np.exp(-err / e.cfg.rewards.tracking_sigma)
 
 
 def _tracking_ang_vel(e, _t) -> np.ndarray:
@@ -113,6 +113,9 @@ class RewardConfig:
         "termination": -20.0,
     })
     unscaled: frozenset[str] = frozenset({"termination"})
+    # kernel width of the linear-velocity tracking term, m^2/s^2. legged_gym's 0.25 pays 78 % for a
+    # 0.25 m/s error, which at commands up to 0.5 m/s lets stepping in place pass for walking.
+    tracking_sigma: float = 0.25
     # legged_gym's only_positive_rewards: the per-step sum of the shaping terms is clipped at zero
     only_positive: bool = True
 

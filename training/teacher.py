@@ -20,6 +20,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from training.env import EnvConfig, KuavoLocoEnv
+from training.rewards import RewardConfig
 from training.terrain import TerrainConfig
 
 PRESETS: dict[str, dict] = {
@@ -28,8 +29,11 @@ PRESETS: dict[str, dict] = {
         "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
     },
     "cpu": {
-        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True, residual_reference=True),
-        "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
+        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True, residual_reference=True,
+                    rewards=RewardConfig(tracking_sigma=0.1)),
+        # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
+        # rate at its 1e-5 floor for most of the first 480 iterations
+        "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
     },
     "paper": {
         "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10), amp=True, residual_reference=True),
@@ -51,7 +55,7 @@ def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> 
     algorithm = {
         "class_name": "training.amp:AMPPPO" if amp else "PPO", "num_learning_epochs": p["epochs"], "num_mini_batches": p["minibatches"],
         "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005,
-        "learning_rate": 1e-3, "max_grad_norm": 1.0, "schedule": "adaptive", "desired_kl": 0.01,
+        "learning_rate": 1e-3, "max_grad_norm": 1.0, "schedule": "adaptive", "desired_kl": p.get("desired_kl", 0.01),
         "symmetry_cfg": {"data_augmentation_func": "training.env:mirror_augmentation",
                          "use_data_augmentation": False, "use_mirror_loss": True, "mirror_loss_coeff": 0.5},
     }

@@ -15,6 +15,12 @@ to its range. ``counters()`` adds request->feedback and full-cycle latency p50/p
 
 The same code runs in simulation (python-can's ``socketcand`` client against
 ``sim_hw.can_motors.SocketcandServer``) and on the robot (``socketcan`` on ``can0``, CAN-FD).
+
+Rate limits. A channel with bit rates (every ``socketcan`` one) refuses a rate whose frames fill
+more than ``max_wire_load`` of the wire: the robot's 14 motors on one 1/2 Mbit/s CAN-FD bus need
+2.31 ms a cycle, so at most ~390 Hz there (Leju runs 250 Hz); 500 Hz-1 kHz needs the motors split
+over more buses (the power board has separate left-arm, right-arm and neck connectors) or a faster
+data phase. The emulator's TCP link has no wire; there the limit is the two Python processes.
 """
 from __future__ import annotations
 
@@ -31,7 +37,7 @@ import numpy as np
 
 from drivers.can.codec import (CanDecodeError, CanMotor, CommandPacker, SpecialCommand, can_motors,
                                decode_feedback, describe_error, encode_special,
-                               error_clearable, is_bus_off, ranges_of)
+                               error_clearable, frame_wire_time_s, is_bus_off, ranges_of)
 from drivers.joint_bus import BusHealth, JointCommand, JointState
 from drivers.robot import ROBOT, RobotDescription
 
@@ -45,6 +51,15 @@ class CanChannelConfig:
     channel: str = "can0"
     fd: bool = False
     options: Mapping[str, Any] = field(default_factory=dict)  # more python-can kwargs (host, port, ...)
+    # The wire's bit rates, for the cycle-time budget (set on the adapter, e.g. ``ip link``, not here);
+    # None: no wire (the emulator's TCP link), no budget.
+    bitrate: float | None = None
+    data_bitrate: float | None = None  # CAN-FD data phase; None: classic CAN
+
+    def cycle_wire_time_s(self, motors: int) -> float:
+        """Bus time of one cycle: a command and its reply per motor (0 without a wire)."""
+        return 0.0 if self.bitrate is None else 2 * motors * frame_wire_time_s(
+            self.bitrate, self.data_bitrate if self.fd else None)
 
     @classmethod
     def socketcand(cls, host: str, port: int, channel: str = "can0", name: str | None = None) -> "CanChannelConfig":
@@ -53,8 +68,8 @@ class CanChannelConfig:
 
     @classmethod
     def socketcan(cls, channel: str = "can0", fd: bool = True, name: str | None = None) -> "CanChannelConfig":
-        """The robot: kernel SocketCAN (the BUSMUST adapter), CAN-FD as the LLD configures it."""
-        return cls(name or channel, "socketcan", channel, fd)
+        """The robot: kernel SocketCAN (the BUSMUST adapter), CAN-FD at 1/2 Mbit/s as the LLD configures it."""
+        return cls(name or channel, "socketcan", channel, fd, bitrate=1e6, data_bitrate=2e6 if fd else None)
 
     def open(self) -> can.BusABC:
         if self.interface == "socketcand":
@@ -79,7 +94,8 @@ def _quiet_partial_reads() -> None:
 class CanBusConfig:
     channels: tuple[CanChannelConfig, ...] = (CanChannelConfig(),)
     rate_hz: float = 500.0
-    reply_window: float = 0.8  # fraction of the period spent waiting for the cycle's replies
+    reply_window: float = 0.95  # fraction of the period spent waiting for the cycle's replies
+    max_wire_load: float = 0.9  # refuse a rate whose frames would fill more of the wire than this
     max_missed: int = 3  # consecutive missing replies before a motor counts as not answering
     bringup_attempts: int = 5  # cycles each of rest and enable may take before the motor fails
     startup_timeout_s: float = 1.0  # start() waits this long for every motor to come up
@@ -147,10 +163,19 @@ class _Channel:
         specs = can_motors(robot, cfg.name)
         if not specs:
             raise ValueError(f"the robot has no CAN motors on channel {cfg.name!r}")
+        wire_s = cfg.cycle_wire_time_s(len(specs))
+        if wire_s * bus_cfg.rate_hz > bus_cfg.max_wire_load:
+            raise ValueError(
+                f"{bus_cfg.rate_hz:g} Hz is more than channel {cfg.name!r} can carry: {len(specs)} motors need "
+                f"{wire_s * 1e3:.2f} ms of wire time per cycle at {cfg.bitrate / 1e6:g}"
+                f"{'/' + format(cfg.data_bitrate / 1e6, 'g') if cfg.fd and cfg.data_bitrate else ''} Mbit/s; "
+                f"at most {bus_cfg.max_wire_load / wire_s:.0f} Hz (split the motors over more buses for more)")
         self.cfg, self.bus_cfg, self.owner = cfg, bus_cfg, owner
         self.ranges = ranges_of(specs)
         self.links = {mid: _Link(s) for mid, s in sorted(specs.items())}
         self.packer = CommandPacker(tuple(self.links), self.ranges)
+        # (command, phases, frames, clipped frames); the command by identity: send() stores a fresh copy
+        self._packed: tuple[JointCommand | None, tuple[Phase, ...], list[tuple[int, can.Message]], int] | None = None
         self.joint_of = np.array([lk.spec.joint_index for lk in self.links.values()], dtype=np.int64)
         # Before the first command, when commands go stale and for failed motors: damping at the joint's kd.
         self.idle_values = np.zeros((len(self.links), 5))
@@ -236,7 +261,20 @@ class _Channel:
             self.started.set()
 
     def _frames(self) -> list[tuple[int, can.Message]]:
+        """This cycle's frames. The runtime commands at 50 Hz and the bus cycles at 250-1000 Hz, so the
+        frames of one (command, bring-up phases) pair are packed once and resent: packing costs a
+        few hundred µs, a sixth of a 500 Hz cycle, that the replies would otherwise lose."""
         cmd = self.owner.command_for_cycle()
+        phases = tuple(lk.phase for lk in self.links.values())
+        if self._packed is None or self._packed[0] is not cmd or self._packed[1] != phases:
+            self._packed = (cmd, phases, *self._pack(cmd))
+        _, _, out, clipped = self._packed
+        if clipped:
+            with self.lock:
+                self.counters["clipped"] += clipped
+        return out
+
+    def _pack(self, cmd: JointCommand | None) -> tuple[list[tuple[int, can.Message]], int]:
         values = self.idle_values.copy()
         if cmd is not None:
             live = np.array([lk.phase is Phase.ACTIVE for lk in self.links.values()])
@@ -251,9 +289,7 @@ class _Channel:
                 d = encode_special(mid, SpecialCommand.ENABLE, self.ranges).data
             out.append((mid, can.Message(arbitration_id=mid, data=d, is_extended_id=False, is_fd=self.cfg.fd,
                                          bitrate_switch=self.cfg.fd)))
-        with self.lock:
-            self.counters["clipped"] += int(np.count_nonzero(clipped.any(axis=1)))
-        return out
+        return out, int(np.count_nonzero(clipped.any(axis=1)))
 
     def _drain(self, bus: can.BusABC) -> None:
         """Frames already queued before this cycle sends anything."""

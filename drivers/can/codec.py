@@ -34,6 +34,22 @@ SPECIAL_PREFIX = b"\xff" * 7
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit (linux/can/error.h), as socketcand forwards it
 
 
+def frame_wire_time_s(bitrate: float, data_bitrate: float | None = None) -> float:
+    """Bus time of one 8-byte standard-id frame, with typical bit stuffing and the 3-bit gap.
+
+    Classic CAN: 47 overhead + 64 data bits, a stuff bit every 5 of the 98 stuffable bits at worst
+    (we take half of that, ~10), 3 interframe bits. CAN-FD with bit-rate switch (``data_bitrate``
+    set): 30 bits at the nominal rate (arbitration, ACK, EOF, gap) and 96 in the data phase (ESI,
+    DLC, data, stuff count, CRC-17 with its fixed stuff bits) plus ~9 dynamic stuff bits. One
+    command and its reply cost twice this; 14 motors on one 1/2 Mbit/s CAN-FD bus need ~2.4 ms.
+    """
+    if bitrate <= 0 or (data_bitrate is not None and data_bitrate <= 0):
+        raise ValueError("bit rates must be positive")
+    if data_bitrate is None:
+        return (47 + 8 * FRAME_DLC + 10 + 3) / bitrate
+    return 30 / bitrate + (96 + 9) / data_bitrate
+
+
 class CanDecodeError(ValueError):
     """A frame that does not decode; ``reason`` is a short stable tag for counters and logs."""
 

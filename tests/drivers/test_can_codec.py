@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from drivers.can.codec import (COMMAND_FIELDS, FIELD_BITS, POSITION_BITS, CanDecodeError, CommandPacker,
                                MotorCommand, MotorError, MotorFeedback, SpecialCommand, can_motors,
                                decode_command, decode_feedback, describe_error, encode_command,
-                               encode_feedback, encode_special, error_clearable, ranges_of, step)
+                               encode_feedback, encode_special, error_clearable, frame_wire_time_s, ranges_of,
+                               step)
 from drivers.robot import ROBOT, CanRange
 
 MOTORS = can_motors(ROBOT)
@@ -222,3 +223,11 @@ def test_error_table() -> None:
         assert MotorError.of(code) is MotorError.SELF_TEST and not error_clearable(code)
     assert MotorError.of(0x11) is None and not error_clearable(0x11) and "undocumented" in describe_error(0x11)
     assert MotorError.of(0) is MotorError.NONE
+
+
+def test_frame_wire_time_by_hand() -> None:
+    # classic: 47 + 64 + 10 stuff + 3 gap = 124 bits; FD: 30 nominal bits + 105 data-phase bits
+    assert frame_wire_time_s(1e6) == pytest.approx(124e-6)
+    assert frame_wire_time_s(1e6, 2e6) == pytest.approx(30e-6 + 52.5e-6)
+    with pytest.raises(ValueError):
+        frame_wire_time_s(0.0)

@@ -39,6 +39,7 @@ def test_default_robot_config_refuses_naming_the_ethercat_joints(tmp_path):
     ({"imu": "mpu6050"}, "io.imu must be one of"),
     ({"can_channels": [{"name": "c", "interface": "udp_multicast", "channel": "x"}]}, "never udp_multicast"),
     ({"can_channels": []}, "non-empty list"),
+    ({"can_channels": [{"name": "can0", "interface": "socketcan", "channel": "can0", "bitrate": "1M"}]}, "bit rate"),
     ({"lidar_point_port": 0}, "UDP port"),
     ({"gpu": True}, "unknown keys"),
 ])

@@ -294,6 +294,30 @@ def test_command_reaches_motor_quantised_and_feedback_returns(rig: Rig) -> None:
     assert c["sent"] >= c["received"] > 0 and c["latency_p50_us"] > 0 and c["latency_p99_us"] >= c["latency_p50_us"]
 
 
+def test_a_new_command_replaces_the_resent_frames(rig: Rig) -> None:
+    rig.bus.start()
+    k, j = row(rig.bank, 0x0A), ROBOT.joint_names.index("zarm_r5_joint")
+    rng = rig.bank.ranges[0x0A]
+    for target in (-0.5, 0.25):
+        cmd = joint_command()
+        cmd.q[j] = target
+        rig.bus.send(cmd)
+        wait_for(lambda: abs(rig.bank.targets().q[k] - target) <= step(rng.position, POSITION_BITS))
+    clipped = rig.bus.health().counters["clipped"]
+    cmd.kp[j] = 1e4  # beyond the kp range: clipped on every cycle it is sent, not once per command
+    rig.bus.send(cmd)
+    rig.wait_cycles(5)
+    assert rig.bus.health().counters["clipped"] >= clipped + 4
+
+
+def test_a_rate_the_wire_cannot_carry_is_refused() -> None:
+    robot_bus = (CanChannelConfig.socketcan("can0"),)  # 14 motors, CAN-FD at 1/2 Mbit/s: 2.31 ms a cycle
+    CanJointBus(CanBusConfig(channels=robot_bus, rate_hz=250.0))
+    with pytest.raises(ValueError, match=r"500 Hz is more than channel 'can0' can carry: 14 motors need 2\.31 ms.*at most 390 Hz"):
+        CanJointBus(CanBusConfig(channels=robot_bus, rate_hz=500.0))
+    CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", 1),), rate_hz=1000.0))  # no wire
+
+
 def test_injected_error_reported_within_one_cycle(rig: Rig) -> None:
     rig.bus.start()
     rig.bus.send(joint_command())
