@@ -263,7 +263,8 @@ def bench_udp(seconds: float, voxel: float) -> dict:
     return out
 
 
-ELEVATION_SITES = {"flat": (0.0, 0.0), "slope_up": (3.0, 0.0), "stairs_up": (2.2, 0.0)}  # on the feature
+ELEVATION_SITES = {"flat": (0.0, 0.0), "slope_up": (3.0, 0.0), "slope_down": (2.75, 0.0), "stairs_up": (2.2, 0.0),
+                   "stairs_down": (2.0, 0.0), "beam": (2.5, 0.0)}  # on the feature
 
 
 class WalkIn:

@@ -4,14 +4,18 @@ Each registered scan (``LidarOdometry``'s ``on_scan``: deskewed points in the od
 fused into an ``ElevationMap`` recentred on the base. ``height_scan`` samples the inpainted map
 on the 17 x 11 grid around the given base pose (odometry frame) and encodes it.
 
-Unknown cells (never seen, or holes too large to inpaint) are explicitly set to the base's own
-ground height: the inpainted map under the base, or, where that is unknown too, the base height
-minus the nominal standing height. To the policy, unknown terrain then reads as flat ground at
-the level it stands on, which is neither a step nor a drop it would react to. The unknown
-fraction of the last height scan is reported in ``health`` (flag ``unknown_cells`` above
-``max_unknown_fraction``) so the runtime can refuse to walk blind.
+Unknown cells (never seen, or holes too large to inpaint) are filled from a terrain prior: a
+plane through the ground under the base (the inpainted map there, or the base height minus the
+nominal standing height) fitted to the known map cells within ``prior_radius`` of the base that
+lie within ``prior_outlier`` of it (RANSAC, so obstacles and drop edges do not tilt it). Too few
+known cells (or a plane steeper than ``prior_max_grade``) leave flat ground at
+the base's own level. To the policy, unknown terrain then reads as the terrain it stands on
+continued: a slope stays a slope under and behind the robot, a flight of stairs reads as its mean
+incline (error at most half a step), and flat ground stays flat. The unknown fraction of the last
+height scan is reported in ``health`` (flag ``unknown_cells`` above ``max_unknown_fraction``) so
+the runtime can refuse to walk blind.
 
-The torso-mounted MID-360 cannot see the ground within ~0.4 m ahead of the base nor anything
+The torso-mounted MID-360 cannot see the ground within ~0.5 m ahead of the base nor anything
 behind it: standing still, 76-82 % of the footprint stays unknown (bench.perception); the map
 fills it from what the robot saw while walking up (0 % unknown after a 2 m approach). Measured
 RMSE of the height-scan heights there: 0.6 / 0.8 / 1.1 cm on flat / slope_up / stairs_up.
@@ -36,6 +40,11 @@ class TerrainConfig:
     grid: HeightScanGrid = field(default_factory=HeightScanGrid)
     standing_height: float = field(default_factory=lambda: standing_base_pose()[0])  # base above the soles, m
     max_unknown_fraction: float = 0.2
+    prior_radius: float = 1.5  # m around the base: known cells the terrain-prior plane is fitted to
+    prior_outlier: float = 0.05  # m off the plane: not ground (an obstacle, a drop, the floor beside a beam)
+    prior_hypotheses: int = 64  # RANSAC planes tried
+    prior_min_cells: int = 30  # fewer known cells: flat prior at the base's level
+    prior_max_grade: float = 0.6  # |gradient| above this (31 deg) is no walkable plane: flat prior
 
 
 class TerrainPerception:
@@ -48,6 +57,7 @@ class TerrainPerception:
         self._stamp_ns: int | None = None
         self._health = {"ok": False, "flags": ["no_map"], "scans": 0, "last_update_ms": None,
                         "unknown_fraction": None}
+        self._prior_cache: tuple[int, np.ndarray] | None = None  # (scans, gradient)
 
     def on_scan(self, scan: RegisteredScan) -> None:
         t0 = time.perf_counter()
@@ -67,19 +77,65 @@ class TerrainPerception:
             if self._stamp_ns is None:
                 return None
             query = lambda x, y: self._map.query(x, y, inpaint=True)  # noqa: E731
-            h = self.cfg.grid.sample(query, base_pos[None], np.array([base_yaw]))[0].astype(np.float64)
+            xy = self.cfg.grid.scan_points(base_pos[None], np.array([base_yaw]))[0]
+            h = query(xy[:, 0], xy[:, 1]).astype(np.float64)
             ground = float(query(base_pos[0], base_pos[1]))
+            if not np.isfinite(ground):
+                ground = float(base_pos[2]) - self.cfg.standing_height
+            unknown = ~np.isfinite(h)
+            if unknown.any():
+                h[unknown] = self._prior(base_pos[:2], ground, xy[unknown])
             stamp = self._stamp_ns
-        if not np.isfinite(ground):
-            ground = float(base_pos[2]) - self.cfg.standing_height
-        unknown = ~np.isfinite(h)
-        h[unknown] = ground
         fraction = float(unknown.mean())
         with self._lock:
             self._health["unknown_fraction"] = fraction
             flags = ["unknown_cells"] if fraction > self.cfg.max_unknown_fraction else []
             self._health["flags"], self._health["ok"] = flags, not flags
         return stamp, h, unknown
+
+    def _prior(self, base_xy: np.ndarray, ground: float, xy: np.ndarray) -> np.ndarray:
+        """Terrain-prior heights at ``xy`` (k, 2): the ground plane through (base, ``ground``); see the module doc.
+
+        The plane's gradient is fitted once per map update (10 Hz), not per height scan (50 Hz).
+        """
+        key = self._health["scans"]
+        if self._prior_cache is None or self._prior_cache[0] != key:
+            self._prior_cache = (key, self._fit_gradient(base_xy, ground))
+        return ground + (xy - base_xy) @ self._prior_cache[1]
+
+    def _fit_gradient(self, base_xy: np.ndarray, ground: float) -> np.ndarray:
+        """Gradient of the prior plane through (base, ``ground``); zero (flat) when nothing fits.
+
+        RANSAC over planes through the anchor and two known cells (the plane with most cells within
+        ``prior_outlier``), then least squares on its inliers: a ridge such as a beam keeps its own
+        level instead of being tilted toward the floor beside it.
+        """
+        cfg = self.cfg
+        flat = np.zeros(2)
+        gx, gy = self._map.cell_centres()
+        h = self._map.heights(inpaint=False)
+        dx, dy = np.meshgrid(gx - base_xy[0], gy - base_xy[1], indexing="ij")
+        sel = np.isfinite(h) & (dx * dx + dy * dy <= cfg.prior_radius ** 2)
+        if np.count_nonzero(sel) < cfg.prior_min_cells:
+            return flat
+        a = np.column_stack([dx[sel], dy[sel]])
+        z = h[sel].astype(np.float64) - ground
+        rng = np.random.default_rng(0)  # same map, same prior
+        pairs = rng.integers(0, len(z), (cfg.prior_hypotheses, 2))
+        m = a[pairs]  # (H, 2, 2): plane z = g . (dx, dy) through the anchor and two cells
+        det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+        ok = np.abs(det) > 1e-4
+        inv = np.stack([np.stack([m[ok, 1, 1], -m[ok, 0, 1]], -1), np.stack([-m[ok, 1, 0], m[ok, 0, 0]], -1)], -2)
+        grads = np.einsum("hij,hj->hi", inv, z[pairs[ok]]) / det[ok, None]
+        grads = np.vstack([np.zeros((1, 2)), grads[np.hypot(grads[:, 0], grads[:, 1]) <= cfg.prior_max_grade]])
+        inliers = np.abs(a @ grads.T - z[:, None]) <= cfg.prior_outlier
+        keep = inliers[:, int(np.argmax(inliers.sum(0)))]
+        if np.count_nonzero(keep) < cfg.prior_min_cells:
+            return flat
+        grad = np.linalg.lstsq(a[keep], z[keep], rcond=None)[0]
+        if not np.all(np.isfinite(grad)) or np.hypot(*grad) > cfg.prior_max_grade:
+            return flat
+        return grad
 
     def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
         """(stamp_ns, encoded (187,)) for the policy (runtime ExteroSource); None before any scan."""
