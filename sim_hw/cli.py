@@ -11,6 +11,7 @@ import time
 
 from drivers.zenoh_link import DEFAULT_SIM_PORT, loopback_endpoint
 from sim_hw.emulator import EmulatorConfig, Faults, HardwareEmulator
+from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.scenes import SCENE_NAMES
 
 
@@ -44,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--depth", action="store_true", help="render and publish the head depth camera (30 Hz)")
     p.add_argument("--xsens-pty", action="store_true",
                    help="also stream the IMU as an Xsens MTi on a pseudo-terminal (its path is in the status reply)")
-    p.add_argument("--lidar-rate", type=float, default=20000.0, help="emulated LiDAR points per second")
+    p.add_argument("--lidar-rate", type=float, default=DEFAULT_POINT_RATE, help="emulated LiDAR points per second")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process dies (set by guidewalk-run for its child emulator)")
     return p.parse_args(argv)

@@ -31,6 +31,7 @@ from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
+from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
 
@@ -74,7 +75,7 @@ class EmulatorConfig:
     harness: bool = False  # hang the robot in a gantry spring until released
     can_port: int | None = None  # serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1 (0 = any)
     lidar_ports: tuple[int, int] | None = None  # emulated MID-360: (point, IMU) UDP ports on 127.0.0.1
-    lidar_point_rate: float = 20000.0  # points/s (native 200k; 20k keeps the 1 kHz loop real time here)
+    lidar_point_rate: float = DEFAULT_POINT_RATE  # points/s (native 200k; see sim_hw.lidar)
     depth_camera: bool = False  # render the head depth camera (320x180 at 30 Hz) and publish it on zenoh
     xsens_pty: bool = False  # also stream the IMU as an Xsens MTi (MTData2 at 400 Hz) on a pseudo-terminal
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)

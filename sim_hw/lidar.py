@@ -31,9 +31,11 @@ NATIVE_POINT_RATE = 200_000.0  # pts/s of the real MID-360
 # Emulated default, measured with bench/livox.py (real-time 1 kHz loop, shared 2-core dev box):
 # with box/plane terrain the full cast + encode + send path sustains ~0.3-1M pts/s per core (native
 # 200k costs ~18-25 % of a core), but a 200x200 heightfield costs ~7-13 µs per ray: only ~100-150k
-# pts/s per core, so the native rate cannot run in real time there. 20k pts/s (10 % of native,
-# ~2,000 points per 100 ms frame) costs 6-15 % of a core on either terrain, leaving the physics its budget.
-DEFAULT_POINT_RATE = 20_000.0
+# pts/s per core, so the native rate cannot run in real time there (no scene of ours has one).
+# 60k pts/s (30 % of native, ~6,000 points per 100 ms frame) costs ~6-20 % of a core on box terrain
+# and is what the odometry needs: over the bench's course loop, drift 0.13 % at 60k, 0.14 % at
+# the native 200k, but 6.7 % at 20k, where the wall and post get too few points to pin x and y.
+DEFAULT_POINT_RATE = 60_000.0
 ELEVATION_DEG = (-7.0, 52.0)
 BLIND_M = 0.1
 MAX_RANGE_M = 40.0

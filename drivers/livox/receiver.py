@@ -168,17 +168,21 @@ class LivoxReceiver:
     """Receives MID-360 point and IMU streams on their own threads.
 
     Frames go to ``on_frame`` and/or a bounded queue (``get_frame``); IMU samples to ``on_imu``
-    and/or ``get_imu``. Callbacks run on the receive threads: keep them short. Use port 0 to let
+    and/or ``get_imu``. A stream with a callback gets no queue unless one is sized explicitly, so
+    ``dropped_frames``/``dropped_imu`` count only what a queue reader really missed. Callbacks run
+    on the receive threads: keep them short. Use port 0 to let
     the OS choose (see ``point_address``). ``multicast_group`` (off by default) joins that group on
     the interface ``host``; a real MID-360 unicasting to this host needs ``host`` = the host's IP.
     """
 
     def __init__(self, host: str = "127.0.0.1", point_port: int = 56301, imu_port: int | None = 56401,
                  window_s: float = 0.1, *, on_frame: Callable[[LidarFrame], None] | None = None,
-                 on_imu: Callable[[LidarImuSample], None] | None = None, frame_queue: int = 4,
-                 imu_queue: int = 400, multicast_group: str | None = None, rcvbuf: int = DEFAULT_RCVBUF,
+                 on_imu: Callable[[LidarImuSample], None] | None = None, frame_queue: int | None = None,
+                 imu_queue: int | None = None, multicast_group: str | None = None, rcvbuf: int = DEFAULT_RCVBUF,
                  drop_empty: bool = True, idle_flush_s: float = 0.25) -> None:
         self._on_frame, self._on_imu = on_frame, on_imu
+        frame_queue = (0 if on_frame else 4) if frame_queue is None else frame_queue
+        imu_queue = (0 if on_imu else 400) if imu_queue is None else imu_queue
         self._frames: _LatestQueue[LidarFrame] | None = _LatestQueue(frame_queue) if frame_queue > 0 else None
         self._imu: _LatestQueue[LidarImuSample] | None = _LatestQueue(imu_queue) if imu_queue > 0 else None
         self._drop_empty, self._idle_flush_s = drop_empty, idle_flush_s

@@ -172,7 +172,7 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
     """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see,
     with the LiDAR chain in its own process (the default, over zenoh) or inside the runtime."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--odometry", "lidar",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "course", "--odometry", "lidar",
                            "--perception", perception, "--duration", "8", "--out", str(out), "--no-status"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -180,10 +180,14 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
     ext = s["exteroception"]
     assert s["fell"] is False
     assert ext["health"]["terrain"]["scans"] > 25  # 10 Hz frames for ~8 s; a loaded machine drops some
-    # odometry and height scan are scored against ground truth but not bounded here: standing on flat ground
-    # (a degenerate scene for LiDAR odometry) the runs gave 0.04-1.5 m odometry error and 2.9-10 cm height-scan
-    # RMSE, so the issue's bounds are not met reliably yet (see bench/perception.py); the data path must work
+    # standing at the course's start (the wall and post 2.5-4.5 m ahead pin x and y; an open floor would not):
+    # in its own process the runs gave 1.0-1.2 cm odometry error and 2.0-3.0 cm height-scan RMSE at the
+    # emulator's 60k pts/s. Inline, sharing the runtime's GIL, most scans come out degenerate and the error
+    # was 0.07-1.2 m: that mode only has to deliver the data.
     assert np.isfinite(ext["odometry_error_m"]) and np.isfinite(ext["height_scan_rmse_m"])
+    if perception == "process":
+        assert ext["odometry_error_m"] < 0.1
+        assert ext["height_scan_rmse_m"] < 0.05
     assert ext["health"]["depth"]["counters"]["decoded"] > 40  # 30 Hz depth over zenoh; fewer when loaded
 
 

@@ -17,6 +17,7 @@ from drivers.robot import ROBOT
 from drivers.zenoh_bus import ZenohJointBus
 from drivers.zenoh_link import free_port, loopback_endpoint, request
 from sim_hw.emulator import Faults
+from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 
 R = ROBOT
@@ -187,7 +188,7 @@ def test_emulated_lidar_streams_livox_packets_to_a_receiver(emulator_factory):
         imu = rx.get_imu(timeout=1.0)
     assert emu.stats.counters["published"] > 0
     for f in frames[1:]:
-        assert 1000 < len(f.points) <= 20000 * 0.1 + 96  # ~20k pts/s in 100 ms windows
+        assert 1000 < len(f.points) <= DEFAULT_POINT_RATE * 0.1 + 96  # the default rate in 100 ms windows
         r = np.linalg.norm(f.points, axis=1)
         assert r.min() >= 0.1 and np.isfinite(r).all()  # blind zone respected
     assert imu is not None and abs(np.linalg.norm(imu.acc) - 9.81) < 0.3
