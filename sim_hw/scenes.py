@@ -25,6 +25,7 @@ _KINDS = ("terrain", "obstacle")
 _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]*")
 _CELL = 0.05  # m, smallest cell of height_at's lookup table
 _MAX_CELLS = 1 << 18
+EPS = 1e-9  # m, slack of the exact primitive tests against rounding
 
 
 def _check_finite(what: str, values) -> None:
@@ -166,13 +167,15 @@ class _Tables:
         b = prim < n_box
         coef, w, vert = self.coef[prim[b]], self.half[prim[b]], self.vertical[prim[b]]
         u = coef[..., 0] * x[b, None] + coef[..., 1] * y[b, None] + coef[..., 2]
-        hi = np.where(vert, np.where(np.abs(u) <= w, np.inf, -np.inf), u + w)
+        # EPS: where two abutting boxes share a face (stair treads), both slab tests must not miss
+        # the shared line by a rounding error and leave a hole down to the ground there
+        hi = np.where(vert, np.where(np.abs(u) <= w + EPS, np.inf, -np.inf), u + w)
         face[b] = hi.argmin(axis=1)
         hi = hi.min(axis=1)
         lo = np.where(vert, -np.inf, u - w).max(axis=1)
-        top[b] = np.where(lo <= hi, hi, -np.inf)
+        top[b] = np.where(lo <= hi + EPS, hi, -np.inf)
         c = self.cyl[prim[~b] - n_box]
-        hit = (x[~b] - c[:, 0]) ** 2 + (y[~b] - c[:, 1]) ** 2 <= c[:, 2]
+        hit = (x[~b] - c[:, 0]) ** 2 + (y[~b] - c[:, 1]) ** 2 <= c[:, 2] + EPS
         top[~b] = np.where(hit, c[:, 3], -np.inf)
         return top, face
 

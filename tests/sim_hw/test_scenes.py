@@ -83,6 +83,17 @@ def test_stairs_down_starts_on_platform():
     assert s.height_at(*s.goal[:2]) == 0.0 and s.goal[0] > 1.5 + 3 * 0.3
 
 
+@pytest.mark.parametrize("name", ["stairs_up", "stairs_down"])
+def test_shared_tread_faces_leave_no_hole(name):
+    """Exactly on the face two treads share, the surface is one of theirs, never the ground below (a
+    rounding miss there once left a 0 m trench in the height grid and the elevation bench)."""
+    s = build_scene(name)
+    faces = 1.5 + np.arange(1, 6) * 0.3
+    h = s.height_at(faces, np.zeros_like(faces))
+    below, above = s.height_at(faces - 1e-6, 0.0), s.height_at(faces + 1e-6, 0.0)
+    assert np.all((np.isclose(h, below) | np.isclose(h, above)) & (h > 0.05))
+
+
 def test_slope_up_exact_on_pitched_face():
     s = build_scene("slope_up")  # 10 deg over 3 m from x = 1.5
     for d in (0.01, 0.3, 1.5, 2.99):
