@@ -21,8 +21,8 @@ from tqdm import tqdm
 from drivers.robot import ROBOT
 from policy.export import LoadedPolicy, load_policy
 from sim_hw.mjcf import home_qpos
-from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, terrain_success_rate,
-                              trajectory_smoothness)
+from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, outcomes,
+                              terrain_success_rate, trajectory_smoothness)
 from training.nav_env import KuavoNavEnv, NavConfig
 from training.terrain import TERRAIN_TYPES, TerrainConfig
 
@@ -116,6 +116,7 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     for scene in tqdm(SCENES, desc=f"eval[{name}]", unit="scene"):
         env = _scene_env(scene, envs, seed, level, blend)
         records, qdd = rollout(policy, env)
+        result.setdefault("outcomes", {})[scene] = outcomes(records)
         if scene == "obstacles":
             result.update(navigation_metrics(records))
             result["smoothness"] = float(np.mean([trajectory_smoothness(r.xy) for r in records]))
@@ -131,7 +132,7 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     if out:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
-        (out / "eval.md").write_text(table([result]))
+        (out / "eval.md").write_text(table([result]) + "\n" + outcome_table(result))
     return result
 
 
@@ -163,6 +164,15 @@ def trajectory_figure(policy: LoadedPolicy, seed: int, level: int, out: Path, ro
     plt.close(fig)
     env.close()
     return str(path)
+
+
+def outcome_table(result: dict) -> str:
+    """Markdown: per scene, how the episodes ended first (%) and the mean best progress to the goal (%)."""
+    keys = ("arrived", "fell", "collided", "timed_out", "progress")
+    lines = ["| scene | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for scene, o in result.get("outcomes", {}).items():
+        lines.append(f"| {scene} | " + " | ".join(f"{o[k]:.1f}" for k in keys) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def table(results: list[dict], with_paper: bool = True) -> str:

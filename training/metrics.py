@@ -6,6 +6,8 @@ recorded trajectories, so they can be checked on hand-made cases with known answ
 - PO: minimum distance to the obstacles along the trajectory.
 - TSR: traverses the terrain (reaches the goal past the feature) without falling within the limit.
 - joint acceleration: mean |q''| over all joints and steps.
+- outcomes (ours, to read a low rate): the share of episodes that arrived, fell, collided or ran out
+  of time first, and the mean progress (fraction of the start's goal distance covered, at best).
 - trajectory smoothness: sqrt(1/(n-2) sum_i (theta_i - theta_{i+1})^2), theta_i = heading of the
   segment i -> i+1 (differences wrapped to (-pi, pi]).
 """
@@ -60,6 +62,29 @@ def terrain_success_rate(episodes: list[EpisodeRecord]) -> float:
         end = int(np.argmax(fell)) if fell.any() else limit
         ok += bool(np.any(e.goal_distance[:end] < SUCCESS_RADIUS_M))
     return 100.0 * ok / max(1, len(episodes))
+
+
+def outcomes(episodes: list[EpisodeRecord]) -> dict[str, float]:
+    """Shares (%) of episodes whose first event within the limit was arrival, a fall, a collision, or
+    none (timed out), and the mean best progress toward the goal (%)."""
+    counts = dict.fromkeys(("arrived", "fell", "collided", "timed_out"), 0)
+    progress = []
+    for e in episodes:
+        limit = min(len(e.goal_distance), int(round(e.time_limit_s / e.dt)))
+        arrived = arrival_step(e)
+        bad = np.nonzero(e.fallen[:limit] | e.collided[:limit])[0]
+        if arrived is not None:
+            counts["arrived"] += 1
+        elif len(bad):
+            counts["fell" if e.fallen[bad[0]] else "collided"] += 1
+        else:
+            counts["timed_out"] += 1
+        end = bad[0] + 1 if len(bad) else limit
+        start = e.goal_distance[0] if len(e.goal_distance) else np.nan
+        progress.append(1.0 - np.min(e.goal_distance[:max(end, 1)]) / start if start > 0 else np.nan)
+    n = max(1, len(episodes))
+    return {**{k: 100.0 * v / n for k, v in counts.items()},
+            "progress": 100.0 * float(np.nanmean(progress)) if progress else float("nan")}
 
 
 def mean_joint_acceleration(qdd: np.ndarray) -> float:

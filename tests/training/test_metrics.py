@@ -6,8 +6,8 @@ import math
 import numpy as np
 
 from training.evaluate import table
-from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, terrain_success_rate,
-                              trajectory_smoothness)
+from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, outcomes,
+                              terrain_success_rate, trajectory_smoothness)
 
 DT = 0.1
 
@@ -43,6 +43,16 @@ def test_terrain_success_rate_counts_falls_and_time_limits():
     eps = [straight_walk(120), straight_walk(120, fall_at=40), straight_walk(120, fall_at=110),
            straight_walk(120, speed=0.2, limit_s=10.0)]
     assert terrain_success_rate(eps) == 50.0  # fall after arrival still traversed; the slow one is late
+
+
+def test_outcomes_name_what_happened_first():
+    eps = [straight_walk(120), straight_walk(120, fall_at=40), straight_walk(120, collide_at=20),
+           straight_walk(120, speed=0.2, limit_s=10.0)]
+    o = outcomes(eps)
+    assert (o["arrived"], o["fell"], o["collided"], o["timed_out"]) == (25.0, 25.0, 25.0, 25.0)
+    # best progress toward x = 5: on it at step 100, 2.05 m at the fall, 1.05 m at the collision, 2 m of 4.98 late
+    expected = [1.0, 1 - 2.95 / 4.95, 1 - 3.95 / 4.95, 1 - 3.0 / 4.98]
+    assert math.isclose(o["progress"], 100 * np.mean(expected), rel_tol=1e-9)
 
 
 def test_smoothness_formula():

@@ -153,6 +153,9 @@ def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
         assert k in result
     assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
     assert (tmp_path / "eval" / "eval.md").read_text().startswith("| Method |")
+    assert "| scene | arrived | fell |" in (tmp_path / "eval" / "eval.md").read_text()
+    for o in result["outcomes"].values():  # every episode ended one way or another
+        assert math.isclose(o["arrived"] + o["fell"] + o["collided"] + o["timed_out"], 100.0)
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["name"] == "ours"
     assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000
 
