@@ -39,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--nthread", type=int, default=2, help="physics threads")
     v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
-    v.add_argument("--policy", type=Path, required=True, help="exported student (TorchScript)")
+    who = v.add_mutually_exclusive_group(required=True)
+    who.add_argument("--policy", type=Path, help="exported student (TorchScript)")
+    who.add_argument("--teacher", type=Path, help="locomotion-teacher checkpoint: score the composite teacher")
     v.add_argument("--envs", type=int, default=64, help="robots per scene")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--level", type=int, default=1, help="terrain difficulty level")
@@ -72,10 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         from policy.export import ContractError
         from training.evaluate import evaluate, table
 
+        subject = args.teacher or args.policy
+        if not subject.is_file():
+            p.error(f"no such file: {subject}")
         try:
-            result = evaluate(args.policy, args.envs, args.seed, args.level, args.out or args.policy.parent / "eval",
-                              args.name)
-        except ContractError as e:
+            result = evaluate(subject, args.envs, args.seed, args.level, args.out or subject.parent / "eval",
+                              args.name, teacher=args.teacher is not None)
+        except (ContractError, ValueError) as e:
             p.error(str(e))
         print(table([result]))
     return 0

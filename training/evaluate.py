@@ -6,21 +6,28 @@ file, loaded through the contract check). Joint acceleration is the mean over 40
 the terrains. Writes ``eval.json``, ``eval.md`` (the layout of the paper's Table 1, one row per
 policy) and ``trajectories.png`` (32 robots from one start with random headings to one goal among
 the same obstacles) into the output folder.
+
+``--teacher CKPT`` scores the frozen composite teacher (DWA + locomotion teacher, privileged
+observations) on the same scenes instead: the upper bound a distilled student can reach, and the
+check to run before spending hours on distillation.
 """
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from tqdm import tqdm
 
 from drivers.robot import ROBOT
 from policy.export import LoadedPolicy, load_policy
 from sim_hw.mjcf import home_qpos
+from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, outcomes,
                               terrain_success_rate, trajectory_smoothness)
 from training.nav_env import KuavoNavEnv, NavConfig
@@ -40,13 +47,41 @@ def gain_blend_of(policy: LoadedPolicy) -> float:
     return float(np.clip(np.mean((kp[legs] - lo[legs]) / (hi[legs] - lo[legs])), 0.0, 1.0))
 
 
-def _scene_env(scene: str, envs: int, seed: int, level: int, blend: float, spawn_yaw: float = 0.5,
+Actor = Callable[[TensorDict], torch.Tensor]  # the env's observation groups -> contract-space actions
+
+
+@dataclass(frozen=True)
+class Subject:
+    """What is evaluated: an exported student, or the composite teacher (``teacher`` set)."""
+
+    act: Actor
+    gain_blend: float
+    teacher: TeacherCheckpoint | None = None
+    provenance: dict | None = None
+
+    @classmethod
+    def student(cls, path: Path) -> "Subject":
+        policy = load_policy(path)
+        return cls(lambda obs: policy(obs["proprio"], obs["height_scan"], obs["depth"]), gain_blend_of(policy),
+                   provenance=policy.provenance)
+
+    @classmethod
+    def composite_teacher(cls, path: Path) -> "Subject":
+        ckpt = TeacherCheckpoint.read(path)
+        return cls(lambda obs: obs["teacher_action"], ckpt.gain_blend, ckpt,
+                   {"teacher": str(path), "teacher_iteration": ckpt.iteration, "preset": ckpt.preset})
+
+
+def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, spawn_yaw: float = 0.5,
                same_start: bool = False) -> KuavoNavEnv:
     cfg = NavConfig(spawn_yaw=spawn_yaw)
-    cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=blend, max_init_level=0,
-                      terrain=TerrainConfig(types=(scene,), levels=level + 1),
+    residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
+    cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
+                      terrain=TerrainConfig(types=(scene,), levels=level + 1), residual_reference=residual,
                       dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
     env = KuavoNavEnv(cfg)
+    if subject.teacher is not None:
+        env.teacher = load_teacher(subject.teacher, env)
     env.level[:] = level
     env.tile_type[:] = 0
     if same_start:  # one start and one goal for everyone (the trajectory figure); headings stay random
@@ -65,7 +100,7 @@ def _scene_env(scene: str, envs: int, seed: int, level: int, blend: float, spawn
     return env
 
 
-def rollout(policy: LoadedPolicy, env: KuavoNavEnv, steps: int | None = None) -> tuple[list[EpisodeRecord], np.ndarray]:
+def rollout(act: Actor, env: KuavoNavEnv, steps: int | None = None) -> tuple[list[EpisodeRecord], np.ndarray]:
     """Run every env once (no resets counted: an env's episode ends at its first done); returns the
     episode records and the joint accelerations (T, N, 26) of the live envs (0 after their end)."""
     n = env.num_envs
@@ -79,7 +114,7 @@ def rollout(policy: LoadedPolicy, env: KuavoNavEnv, steps: int | None = None) ->
     obs = env.get_observations()
     with torch.inference_mode():
         for t in range(horizon):
-            action = policy(obs["proprio"], obs["height_scan"], obs["depth"])
+            action = act(obs)
             pre_xy, pre_goal = env.base_pos[:, :2].copy(), env.goal[:, :2].copy()
             obs, _, dones, extras = env.step(action)
             d = dones.numpy()
@@ -106,29 +141,29 @@ def rollout(policy: LoadedPolicy, env: KuavoNavEnv, steps: int | None = None) ->
 
 
 def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, out: Path | None = None,
-             name: str = "ours") -> dict:
+             name: str = "ours", teacher: bool = False) -> dict:
+    """Score an exported student (or, with ``teacher``, the composite teacher of that checkpoint)."""
     torch.set_num_threads(1)
-    policy = load_policy(policy_path)
-    blend = gain_blend_of(policy)
+    subject = Subject.composite_teacher(policy_path) if teacher else Subject.student(policy_path)
     result: dict = {"policy": str(policy_path), "name": name, "envs": envs, "seed": seed, "level": level,
-                    "provenance": policy.provenance}
+                    "subject": "composite teacher" if teacher else "student", "provenance": subject.provenance}
     accs = []
     for scene in tqdm(SCENES, desc=f"eval[{name}]", unit="scene"):
-        env = _scene_env(scene, envs, seed, level, blend)
-        records, qdd = rollout(policy, env)
+        env = _scene_env(scene, envs, seed, level, subject)
+        records, qdd = rollout(subject.act, env)
         result.setdefault("outcomes", {})[scene] = outcomes(records)
         if scene == "obstacles":
             result.update(navigation_metrics(records))
             result["smoothness"] = float(np.mean([trajectory_smoothness(r.xy) for r in records]))
         else:
             result[scene] = terrain_success_rate(records)
-            env_acc = _scene_env(scene, envs, seed + 1, level, blend)
-            _, qdd = rollout(policy, env_acc, steps=JOINT_ACC_STEPS)
+            env_acc = _scene_env(scene, envs, seed + 1, level, subject)
+            _, qdd = rollout(subject.act, env_acc, steps=JOINT_ACC_STEPS)
             accs.append(mean_joint_acceleration(qdd))
             env_acc.close()
         env.close()
     result["joint_acc"] = float(np.mean(accs))
-    result["trajectories"] = trajectory_figure(policy, seed, level, out) if out else None
+    result["trajectories"] = trajectory_figure(subject, seed, level, out) if out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
@@ -136,16 +171,16 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     return result
 
 
-def trajectory_figure(policy: LoadedPolicy, seed: int, level: int, out: Path, robots: int = 32) -> str:
+def trajectory_figure(subject: Subject, seed: int, level: int, out: Path, robots: int = 32) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    env = _scene_env("obstacles", robots, seed, level, gain_blend_of(policy), same_start=True)
+    env = _scene_env("obstacles", robots, seed, level, subject, same_start=True)
     goal, start = env.goal[0].copy(), env.spawn_xy[0].copy()  # before the rollout's resets redraw them
-    records, _ = rollout(policy, env)
+    records, _ = rollout(subject.act, env)
     fig, ax = plt.subplots(figsize=(7, 5))
     for x, y, r in env.terrain.scene.obstacle_circles():
         ax.add_patch(Circle((x, y), r, color="0.5", alpha=0.7))

@@ -160,6 +160,15 @@ def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
     assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000
 
 
+def test_eval_scores_the_composite_teacher_on_the_same_scenes(teacher_ckpt):
+    from training.evaluate import evaluate
+
+    result = evaluate(teacher_ckpt, envs=2, seed=0, level=0, teacher=True)
+    assert result["subject"] == "composite teacher" and result["provenance"]["teacher"] == str(teacher_ckpt)
+    assert set(result["outcomes"]) == {"obstacles", "flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam"}
+    assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
+
+
 def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     from training.eval_teacher import run
     from training.terrain import TERRAIN_TYPES
