@@ -4,16 +4,17 @@ Each registered scan (``LidarOdometry``'s ``on_scan``: deskewed points in the od
 fused into an ``ElevationMap`` recentred on the base. ``height_scan`` samples the inpainted map
 on the 17 x 11 grid around the given base pose (odometry frame) and encodes it.
 
-Unknown cells (never seen, or holes too large to inpaint) are filled from a terrain prior: a
-plane through the ground under the base (the inpainted map there, or the base height minus the
-nominal standing height) fitted to the known map cells within ``prior_radius`` of the base that
-lie within ``prior_outlier`` of it (RANSAC, so obstacles and drop edges do not tilt it). Too few
-known cells (or a plane steeper than ``prior_max_grade``) leave flat ground at
-the base's own level. To the policy, unknown terrain then reads as the terrain it stands on
-continued: a slope stays a slope under and behind the robot, a flight of stairs reads as its mean
-incline (error at most half a step), and flat ground stays flat. The unknown fraction of the last
-height scan is reported in ``health`` (flag ``unknown_cells`` above ``max_unknown_fraction``) so
-the runtime can refuse to walk blind.
+Unknown cells (never seen, or holes too large to inpaint) are filled from a terrain prior: the
+ground plane the known map cells within ``prior_radius`` of the base support (RANSAC, so obstacles
+and drop edges do not tilt it), checked against the anchor, the ground under the base (the inpainted
+map there, or the base height minus the nominal standing height): the plane is used when it passes
+within ``prior_anchor_tolerance`` of the anchor, else the best plane through the anchor; with too
+few known cells or only planes steeper than ``prior_max_grade``, flat ground at the anchor. To the
+policy, unknown terrain then reads as the terrain it stands on continued: a slope stays a slope
+under and behind the robot, a flight of stairs reads as its mean incline (error at most half a
+step), and flat ground stays flat. The unknown fraction of the last height scan is reported in
+``health`` (flag ``unknown_cells`` above ``max_unknown_fraction``) so the runtime can refuse to walk
+blind.
 
 The torso-mounted MID-360 cannot see the ground within ~0.5 m ahead of the base nor anything
 behind it: standing still, 76-82 % of the footprint stays unknown (bench.perception); the map
@@ -43,6 +44,7 @@ class TerrainConfig:
     prior_radius: float = 1.5  # m around the base: known cells the terrain-prior plane is fitted to
     prior_outlier: float = 0.05  # m off the plane: not ground (an obstacle, a drop, the floor beside a beam)
     prior_hypotheses: int = 64  # RANSAC planes tried
+    prior_anchor_tolerance: float = 0.06  # m: the measured plane may correct the anchor by this much
     prior_min_cells: int = 30  # fewer known cells: flat prior at the base's level
     prior_max_grade: float = 0.6  # |gradient| above this (31 deg) is no walkable plane: flat prior
 
@@ -57,7 +59,7 @@ class TerrainPerception:
         self._stamp_ns: int | None = None
         self._health = {"ok": False, "flags": ["no_map"], "scans": 0, "last_update_ms": None,
                         "unknown_fraction": None}
-        self._prior_cache: tuple[int, np.ndarray] | None = None  # (scans, gradient)
+        self._prior_cache: tuple[int, tuple[np.ndarray, float]] | None = None  # (scans, (gradient, offset))
 
     def on_scan(self, scan: RegisteredScan) -> None:
         t0 = time.perf_counter()
@@ -94,48 +96,60 @@ class TerrainPerception:
         return stamp, h, unknown
 
     def _prior(self, base_xy: np.ndarray, ground: float, xy: np.ndarray) -> np.ndarray:
-        """Terrain-prior heights at ``xy`` (k, 2): the ground plane through (base, ``ground``); see the module doc.
+        """Terrain-prior heights at ``xy`` (k, 2) around the anchor (base, ``ground``); see the module doc.
 
-        The plane's gradient is fitted once per map update (10 Hz), not per height scan (50 Hz).
+        The plane is fitted once per map update (10 Hz), not per height scan (50 Hz).
         """
         key = self._health["scans"]
         if self._prior_cache is None or self._prior_cache[0] != key:
-            self._prior_cache = (key, self._fit_gradient(base_xy, ground))
-        return ground + (xy - base_xy) @ self._prior_cache[1]
+            self._prior_cache = (key, self._fit_plane(base_xy, ground))
+        grad, offset = self._prior_cache[1]
+        return ground + offset + (xy - base_xy) @ grad
 
-    def _fit_gradient(self, base_xy: np.ndarray, ground: float) -> np.ndarray:
-        """Gradient of the prior plane through (base, ``ground``); zero (flat) when nothing fits.
+    def _fit_plane(self, base_xy: np.ndarray, ground: float) -> tuple[np.ndarray, float]:
+        """(gradient, offset at the base from ``ground``) of the prior plane.
 
-        RANSAC over planes through the anchor and two known cells (the plane with most cells within
-        ``prior_outlier``), then least squares on its inliers: a ridge such as a beam keeps its own
-        level instead of being tilted toward the floor beside it.
+        The plane the known cells support best is used when it passes within ``prior_anchor_tolerance``
+        of the anchor: the cells measure the ground, while the anchor's nominal standing height is a
+        guess (the emulated Kuavo stands 2.9 cm lower). Otherwise (stairs, where one tread ahead
+        outvotes the incline) the best plane through the anchor itself; flat at the anchor when
+        neither fits. A ridge the robot stands on (a beam) is what no plane can continue.
         """
         cfg = self.cfg
-        flat = np.zeros(2)
         gx, gy = self._map.cell_centres()
         h = self._map.heights(inpaint=False)
         dx, dy = np.meshgrid(gx - base_xy[0], gy - base_xy[1], indexing="ij")
         sel = np.isfinite(h) & (dx * dx + dy * dy <= cfg.prior_radius ** 2)
-        if np.count_nonzero(sel) < cfg.prior_min_cells:
-            return flat
-        a = np.column_stack([dx[sel], dy[sel]])
+        a = np.column_stack([dx[sel], dy[sel], np.ones(np.count_nonzero(sel))])
         z = h[sel].astype(np.float64) - ground
+        plane = self._ransac(a, z)
+        if plane is not None and abs(plane[2]) <= cfg.prior_anchor_tolerance:
+            return plane[:2], float(plane[2])
+        through_anchor = self._ransac(a[:, :2], z)
+        return (through_anchor, 0.0) if through_anchor is not None else (np.zeros(2), 0.0)
+
+    def _ransac(self, a: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+        """Plane coefficients (gradient[, offset]: ``a`` has 3 or 2 columns) with most cells within
+        ``prior_outlier`` (RANSAC over minimal subsets, then least squares on the inliers); None with
+        too few cells or inliers."""
+        cfg = self.cfg
+        k = a.shape[1]
+        if len(z) < max(cfg.prior_min_cells, k):
+            return None
         rng = np.random.default_rng(0)  # same map, same prior
-        pairs = rng.integers(0, len(z), (cfg.prior_hypotheses, 2))
-        m = a[pairs]  # (H, 2, 2): plane z = g . (dx, dy) through the anchor and two cells
-        det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-        ok = np.abs(det) > 1e-4
-        inv = np.stack([np.stack([m[ok, 1, 1], -m[ok, 0, 1]], -1), np.stack([-m[ok, 1, 0], m[ok, 0, 0]], -1)], -2)
-        grads = np.einsum("hij,hj->hi", inv, z[pairs[ok]]) / det[ok, None]
-        grads = np.vstack([np.zeros((1, 2)), grads[np.hypot(grads[:, 0], grads[:, 1]) <= cfg.prior_max_grade]])
-        inliers = np.abs(a @ grads.T - z[:, None]) <= cfg.prior_outlier
+        subsets = rng.integers(0, len(z), (cfg.prior_hypotheses, k))
+        m = a[subsets]
+        ok = np.abs(np.linalg.det(m)) > 1e-6
+        coefs = np.linalg.solve(m[ok], z[subsets[ok]][..., None])[..., 0]
+        coefs = np.vstack([np.zeros((1, k)), coefs[np.hypot(coefs[:, 0], coefs[:, 1]) <= cfg.prior_max_grade]])
+        inliers = np.abs(a @ coefs.T - z[:, None]) <= cfg.prior_outlier
         keep = inliers[:, int(np.argmax(inliers.sum(0)))]
         if np.count_nonzero(keep) < cfg.prior_min_cells:
-            return flat
-        grad = np.linalg.lstsq(a[keep], z[keep], rcond=None)[0]
-        if not np.all(np.isfinite(grad)) or np.hypot(*grad) > cfg.prior_max_grade:
-            return flat
-        return grad
+            return None
+        coef = np.linalg.lstsq(a[keep], z[keep], rcond=None)[0]
+        if not np.all(np.isfinite(coef)) or np.hypot(coef[0], coef[1]) > cfg.prior_max_grade:
+            return None
+        return coef
 
     def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
         """(stamp_ns, encoded (187,)) for the policy (runtime ExteroSource); None before any scan."""

@@ -371,6 +371,9 @@ class Run:
                 true_h = grid.sample(scene.height_at, truth[1][None], np.array([yaw]))[0]
                 enc_true = grid.encode(np.array([truth[1][2]]), true_h[None])[0]
                 out["height_scan_rmse_m"] = round(float(np.sqrt(np.mean((scan[1] - enc_true) ** 2))) / grid.scale, 4)
+                # the terrain prior's anchor for unseen cells assumes the nominal standing height
+                ground = float(scene.height_at(truth[1][0], truth[1][1]))
+                out["base_height_above_ground_m"] = round(float(truth[1][2]) - ground, 4)
         return out
 
     def status_line(self, loop: ControlLoop) -> str:

@@ -19,12 +19,13 @@ def seen_ahead(terrain: Terrain, rng: np.random.Generator, n: int = 20_000, x_mi
     return np.column_stack([x, y, terrain(x, y) + rng.normal(0.0, 0.01, n)])
 
 
-def heights_after(terrain: Terrain, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(filled heights, unknown mask, true heights) of the height scan after three scans of ``points``."""
+def heights_after(terrain: Terrain, points: np.ndarray, sag: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(filled heights, unknown mask, true heights) of the height scan after three scans of ``points``, the
+    base ``sag`` below its nominal standing height."""
     perception = TerrainPerception()
     ground = float(terrain(np.zeros(1), np.zeros(1))[0])
     base = np.eye(4)
-    base[2, 3] = ground + STANDING
+    base[2, 3] = ground + STANDING - sag
     for k in range(3):
         perception.on_scan(RegisteredScan(0.1 * k, k, base, base[:3, 3] + [0.13, 0.0, 0.35], points))
     _, h, unknown = perception.heights(base[:3, 3], 0.0)
@@ -41,6 +42,13 @@ def test_unseen_cells_continue_the_terrain_the_robot_stands_on(terrain: Terrain,
     assert unknown.mean() > 0.6  # most of the footprint was never seen
     assert np.sqrt(np.mean((h - true) ** 2)) < bound
     assert np.sqrt(np.mean((true[unknown] - true[unknown].mean()) ** 2)) > 2 * bound  # flat filling would fail
+
+
+@pytest.mark.parametrize("sag", [0.03, -0.04])
+def test_the_seen_ground_corrects_the_nominal_standing_height(sag: float) -> None:
+    ramp = lambda x, y: 0.1 * x  # noqa: E731
+    h, unknown, true = heights_after(ramp, seen_ahead(ramp, np.random.default_rng(3)), sag=sag)
+    assert np.abs(h[unknown] - true[unknown]).max() < 0.01  # not off by the sag
 
 
 def test_an_obstacle_does_not_tilt_the_prior() -> None:

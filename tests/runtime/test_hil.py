@@ -181,7 +181,7 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
     assert s["fell"] is False
     assert ext["health"]["terrain"]["scans"] > 25  # 10 Hz frames for ~8 s; a loaded machine drops some
     # standing at the course's start (the wall and post 2.5-4.5 m ahead pin x and y; an open floor would not):
-    # in its own process the runs gave 1.0-1.2 cm odometry error and 2.0-3.0 cm height-scan RMSE at the
+    # in its own process the runs gave 1.0-2.2 cm odometry error and 1.4-3.0 cm height-scan RMSE at the
     # emulator's 60k pts/s. Inline, sharing the runtime's GIL, most scans come out degenerate and the error
     # was 0.07-1.2 m: that mode only has to deliver the data.
     assert np.isfinite(ext["odometry_error_m"]) and np.isfinite(ext["height_scan_rmse_m"])
