@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--level", type=int, default=2, help="terrain difficulty level")
     e.add_argument("--seed", type=int, default=123)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default next to the checkpoint)")
+    e.add_argument("--vx-max", type=float, default=None, help="commands up to this (default the full 1 m/s)")
+    e.add_argument("--wz-max", type=float, default=None, help="turn commands up to this (default 1 rad/s)")
     s = sub.add_parser("student", help="Stage 1 (DAgger) + Stage 2 (PPO + BC) from a teacher checkpoint, then export")
     s.add_argument("--teacher", type=Path, required=True, help="locomotion-teacher checkpoint (latest.pt)")
     s.add_argument("--preset", choices=sorted(STUDENT_PRESETS), default="cpu")
@@ -60,7 +62,10 @@ def main(argv: list[str] | None = None) -> int:
 
         if not args.checkpoint.is_file():
             p.error(f"no checkpoint at {args.checkpoint}")
-        run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out)
+        try:
+            run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out, args.vx_max, args.wz_max)
+        except ValueError as e:
+            p.error(str(e))
     elif args.cmd == "student":
         from training.student import StudentRun, train_student
 

@@ -3,7 +3,8 @@
 Fixed seeds, one terrain type per batch (flat, stairs up/down, slopes up/down, beam) at a chosen
 difficulty level, >= 100 episodes each, deterministic policy (the actor's mean), no pushes.
 Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, wz in
-[-1, 1] rad/s, plus standing). Prints a table and writes JSON next to the checkpoint.
+[-1, 1] rad/s), or up to ``vx_max``/``wz_max`` (the range the command curriculum has reached, say).
+Prints a table and writes JSON next to the checkpoint.
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ from training.terrain import TERRAIN_TYPES
 
 
 def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100, level: int = 2, seed: int = 123,
-                     episode_s: float = 10.0, nthread: int = 2) -> dict:
+                     episode_s: float = 10.0, nthread: int = 2, vx_max: float | None = None,
+                     wz_max: float | None = None) -> dict:
     torch.set_num_threads(1)
     ckpt = TeacherCheckpoint.read(checkpoint)  # the physics it was trained with: residual origin, gain blend
     results = {}
@@ -33,8 +35,11 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
                       dr=replace(cfg.dr, push_interval_s=1e9))
-        cfg.commands = replace(cfg.commands, initial_vx_max=cfg.commands.vx[1], initial_wz_max=cfg.commands.wz[1],
-                               resample_s=(1e9, 1e9), standing_fraction=0.0, vx=(0.2, cfg.commands.vx[1]))
+        vx_hi, wz_hi = vx_max or cfg.commands.vx[1], wz_max or cfg.commands.wz[1]
+        if not (0.2 < vx_hi <= cfg.commands.vx[1] and 0 < wz_hi <= cfg.commands.wz[1]):
+            raise ValueError(f"vx_max must be in (0.2, {cfg.commands.vx[1]}] and wz_max in (0, {cfg.commands.wz[1]}]")
+        cfg.commands = replace(cfg.commands, initial_vx_max=vx_hi, initial_wz_max=wz_hi, resample_s=(1e9, 1e9),
+                               standing_fraction=0.0, vx=(0.2, vx_hi), wz=(-wz_hi, wz_hi))
         env = KuavoLocoEnv(cfg)
         env.tile_type[:] = t
         lvl = min(level, cfg.terrain.levels - 1)
@@ -63,22 +68,26 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                 if done.all():
                     break
         env.close()
-        results[kind] = {"episodes": episodes, "level": lvl, "fall_rate": float(fell.mean()),
+        results[kind] = {"episodes": episodes, "level": lvl, "vx_range": [0.2, vx_hi], "wz_range": [-wz_hi, wz_hi],
+                         "fall_rate": float(fell.mean()),
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
     return results
 
 
 def format_table(results: dict) -> str:
-    rows = ["| terrain | episodes | level | fall rate | vx error (m/s) | wz error (rad/s) |", "|---|---|---|---|---|---|"]
+    rows = ["| terrain | episodes | level | commands | fall rate | vx error (m/s) | wz error (rad/s) |",
+            "|---|---|---|---|---|---|---|"]
     for kind, r in results.items():
-        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {100 * r['fall_rate']:.1f} % | "
+        cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
+        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {cmd} | {100 * r['fall_rate']:.1f} % | "
                     f"{r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 
 
-def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out: Path | None) -> dict:
-    results = evaluate_teacher(checkpoint, preset, episodes, level, seed)
+def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out: Path | None,
+        vx_max: float | None = None, wz_max: float | None = None) -> dict:
+    results = evaluate_teacher(checkpoint, preset, episodes, level, seed, vx_max=vx_max, wz_max=wz_max)
     table = format_table(results)
     print(table)
     out = out or checkpoint.with_name("eval_teacher.json")

@@ -174,9 +174,12 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     from training.terrain import TERRAIN_TYPES
 
     out = tmp_path / "eval_teacher.json"
-    results = run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out)
+    results = run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=0.5)
     assert set(results) == set(TERRAIN_TYPES)
     for r in results.values():
         assert 0.0 <= r["fall_rate"] <= 1.0 and r["episodes"] == 2
+        assert r["vx_range"] == [0.2, 0.5] and r["wz_range"] == [-1.0, 1.0]
+    with pytest.raises(ValueError, match="vx_max"):
+        run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
     assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
     assert out.with_suffix(".md").read_text().startswith("| terrain |")
