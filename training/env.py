@@ -187,6 +187,7 @@ class KuavoLocoEnv(VecEnv):
         self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
         self._fall_history: list[bool] = []
+        self._track_history: list[float] = []  # per-second tracking of recent episode ends
         self._reset_envs(np.arange(n), initial=True)
         self._compute_state_views(self.state[:, None, :], self._initial_sensors())
         self.obs = self._observations()
@@ -349,8 +350,8 @@ class KuavoLocoEnv(VecEnv):
         self.cmd_timer -= cfg.policy_dt
         self._resample_commands(np.nonzero(self.cmd_timer <= 0)[0])
         done_ids = np.nonzero(dones)[0]
+        self._update_curriculum(done_ids)  # before the log: it reads the episode sums the log resets
         extras = {"time_outs": torch.from_numpy(time_out & ~terminated), "log": self._episode_log(done_ids)}
-        self._update_curriculum(done_ids)
         self._reset_envs(done_ids)
         if len(done_ids):
             self._refresh_views(done_ids)
@@ -522,11 +523,25 @@ class KuavoLocoEnv(VecEnv):
             if np.mean(self._fall_history) < cfg.gain_blend_fall_rate and self.gain_blend > 0:
                 self.set_gain_blend(self.gain_blend - cfg.gain_blend_step)
             self._fall_history.clear()
-        w = cfg.rewards.weights
-        track = self.episode_sums["tracking_lin_vel"][done_ids].mean() / cfg.episode_s
-        if w.get("tracking_lin_vel", 0) > 0 and track > 0.8 * w["tracking_lin_vel"]:
-            self.vx_max = min(cfg.commands.vx[1], self.vx_max + 0.05)
-            self.wz_max = min(cfg.commands.wz[1], self.wz_max + 0.05)
+        self._update_command_curriculum(done_ids)
+
+    def _update_command_curriculum(self, done_ids: np.ndarray) -> None:
+        """Widen the command ranges by 0.05 once the last ``gain_blend_window`` episode ends tracked
+        linear velocity at over 80 % of the term's weight per second lived. Once per window, not per
+        step (a per-step rule would jump to the full range the moment it first holds), and per second
+        of the episode rather than of ``episode_s``, so a fall is not also counted as poor tracking."""
+        cfg = self.cfg
+        weight = cfg.rewards.weights.get("tracking_lin_vel", 0.0)
+        if weight <= 0:
+            return
+        lived = self.episode_length_buf.numpy()[done_ids] * cfg.policy_dt
+        # episode_sums hold weight * kernel * dt summed; per second lived that is weight * mean kernel
+        self._track_history.extend((self.episode_sums["tracking_lin_vel"][done_ids] / np.maximum(lived, 1e-6)).tolist())
+        if len(self._track_history) >= cfg.gain_blend_window:
+            if np.mean(self._track_history) > 0.8 * weight:
+                self.vx_max = min(cfg.commands.vx[1], self.vx_max + 0.05)
+                self.wz_max = min(cfg.commands.wz[1], self.wz_max + 0.05)
+            self._track_history.clear()
 
     # --- symmetry (rsl_rl Symmetry extension) -----------------------------------------------
     def mirror_obs_array(self, obs: torch.Tensor) -> torch.Tensor:

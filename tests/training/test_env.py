@@ -101,3 +101,25 @@ def test_smoke_preset_trains_end_to_end(tmp_path):
     assert data["iter"] >= 1 and "actor_state_dict" in data and "discriminator_state_dict" in str(list(data))
     ckpt2 = train_teacher("smoke", tmp_path / "teacher", iterations=3, resume=True, nthread=1)
     assert torch.load(ckpt2, weights_only=False)["iter"] > data["iter"]
+
+
+def test_command_curriculum_widens_once_per_window_on_good_tracking():
+    e = KuavoLocoEnv(EnvConfig(num_envs=4, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1,
+                               gain_blend_window=8))
+    try:
+        w = e.cfg.rewards.weights["tracking_lin_vel"]
+        start = e.vx_max
+        ids = np.arange(4)
+        e.episode_length_buf[:] = 50  # 1 s lived at 50 Hz
+        e._terminated = np.zeros(4, dtype=bool)
+        e.episode_sums["tracking_lin_vel"][:] = 0.5 * w  # half the weight per second: poor tracking
+        e._update_curriculum(ids)
+        e._update_curriculum(ids)  # a full window of 8 poor episodes
+        assert e.vx_max == start
+        e.episode_sums["tracking_lin_vel"][:] = 0.9 * w  # a short episode that tracked well: 0.9 per second
+        e._update_curriculum(ids)
+        assert e.vx_max == start  # half a window: no decision yet
+        e._update_curriculum(ids)
+        assert e.vx_max == pytest.approx(start + 0.05)  # one step per window, not per call
+    finally:
+        e.close()
