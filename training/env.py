@@ -44,6 +44,7 @@ class CommandConfig:
     vx: tuple[float, float] = (0.0, 1.0)
     wz: tuple[float, float] = (-1.0, 1.0)
     initial_vx_max: float = 0.5  # command curriculum: grows to vx[1] as tracking improves
+    curriculum_rms: float = 0.236  # m/s: tracking error under which the command ranges widen
     initial_wz_max: float = 0.5
     standing_fraction: float = 0.1
     resample_s: tuple[float, float] = (4.0, 8.0)
@@ -188,6 +189,7 @@ class KuavoLocoEnv(VecEnv):
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
         self._fall_history: list[bool] = []
         self._track_history: list[float] = []  # per-second tracking of recent episode ends
+        self.command_tracking = float("nan")  # mean tracking kernel of the last window
         self._reset_envs(np.arange(n), initial=True)
         self._compute_state_views(self.state[:, None, :], self._initial_sensors())
         self.obs = self._observations()
@@ -500,6 +502,7 @@ class KuavoLocoEnv(VecEnv):
                 log[f"Episode_Reward/{k}"] = float(s[done_ids].mean() / self.cfg.episode_s)
                 s[done_ids] = 0.0
             log["Curriculum/vx_max"] = self.vx_max
+            log["Curriculum/command_tracking"] = self.command_tracking
             log["Curriculum/wz_max"] = self.wz_max
             log["Curriculum/mean_level"] = float(self.level.mean())
             log["Curriculum/gain_blend"] = self.gain_blend
@@ -527,9 +530,11 @@ class KuavoLocoEnv(VecEnv):
 
     def _update_command_curriculum(self, done_ids: np.ndarray) -> None:
         """Widen the command ranges by 0.05 once the last ``gain_blend_window`` episode ends tracked
-        linear velocity at over 80 % of the term's weight per second lived. Once per window, not per
-        step (a per-step rule would jump to the full range the moment it first holds), and per second
-        of the episode rather than of ``episode_s``, so a fall is not also counted as poor tracking."""
+        linear velocity, per second lived, better than a kernel value of ``exp(-rms^2 / sigma)`` with
+        rms = ``commands.curriculum_rms`` (legged_gym's 80 % of the weight at its sigma of 0.25, i.e.
+        0.24 m/s, whatever sigma the reward uses). Once per window, not per step (a per-step rule would
+        jump to the full range the moment it first holds), and per second of the episode rather than
+        of ``episode_s``, so a fall is not also counted as poor tracking."""
         cfg = self.cfg
         weight = cfg.rewards.weights.get("tracking_lin_vel", 0.0)
         if weight <= 0:
@@ -538,7 +543,8 @@ class KuavoLocoEnv(VecEnv):
         # episode_sums hold weight * kernel * dt summed; per second lived that is weight * mean kernel
         self._track_history.extend((self.episode_sums["tracking_lin_vel"][done_ids] / np.maximum(lived, 1e-6)).tolist())
         if len(self._track_history) >= cfg.gain_blend_window:
-            if np.mean(self._track_history) > 0.8 * weight:
+            self.command_tracking = float(np.mean(self._track_history)) / weight  # mean kernel, logged
+            if self.command_tracking > np.exp(-cfg.commands.curriculum_rms ** 2 / cfg.rewards.tracking_sigma):
                 self.vx_max = min(cfg.commands.vx[1], self.vx_max + 0.05)
                 self.wz_max = min(cfg.commands.wz[1], self.wz_max + 0.05)
             self._track_history.clear()

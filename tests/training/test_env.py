@@ -112,7 +112,7 @@ def test_command_curriculum_widens_once_per_window_on_good_tracking():
         ids = np.arange(4)
         e.episode_length_buf[:] = 50  # 1 s lived at 50 Hz
         e._terminated = np.zeros(4, dtype=bool)
-        e.episode_sums["tracking_lin_vel"][:] = 0.5 * w  # half the weight per second: poor tracking
+        e.episode_sums["tracking_lin_vel"][:] = 0.5 * w  # mean kernel 0.5 < exp(-0.236^2 / 0.25) = 0.8: poor
         e._update_curriculum(ids)
         e._update_curriculum(ids)  # a full window of 8 poor episodes
         assert e.vx_max == start
