@@ -483,16 +483,23 @@ class SocketcandServer:
                 self._count("bad_commands")
             tokens = buf[start + 1:end].split()
             buf = buf[end + 1:]
-            if frames and tokens[:1] != ["send"]:  # anything else sees the frames before it on the bus
+            if client.state == "raw" and tokens and tokens[0] == "send":
+                self._count("commands")
+                client.raw_ready_at = min(client.raw_ready_at, time.monotonic())
+                try:
+                    frames.append(parse_send(tokens))
+                except ValueError:
+                    self._count("bad_commands")
+                continue
+            if frames:
                 self._on_bus(frames, sender=client)
                 frames = []
-            self._command(client, tokens, frames)
+            self._command(client, tokens)
         if frames:
             self._on_bus(frames, sender=client)
         return rest
 
-    def _command(self, client: _Client, tokens: list[str], frames: list[can.Message]) -> None:
-        """One command; a ``send`` frame joins ``frames``, the batch the caller puts on the bus."""
+    def _command(self, client: _Client, tokens: list[str]) -> None:
         self._count("commands")
         verb = tokens[0] if tokens else ""
         if client.state == "raw":
@@ -515,9 +522,11 @@ class SocketcandServer:
             client.queue(b"< echo >")
         elif verb == "send":
             try:
-                frames.append(parse_send(tokens))
+                msg = parse_send(tokens)
             except ValueError:
                 self._count("bad_commands")
+                return
+            self._on_bus([msg], sender=client)
         else:
             self._count("bad_commands")
             client.queue(b"< error unknown command >")
