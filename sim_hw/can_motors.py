@@ -483,7 +483,7 @@ class SocketcandServer:
                 self._count("bad_commands")
             tokens = buf[start + 1:end].split()
             buf = buf[end + 1:]
-            if client.state == "raw" and tokens and tokens[0] == "send":
+            if client.state == "raw" and tokens and tokens[0] == "send":  # hot path, ahead of _command's checks
                 self._count("commands")
                 client.raw_ready_at = min(client.raw_ready_at, time.monotonic())
                 try:
