@@ -42,6 +42,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
+    p.add_argument("--motor-timeout-ms", type=float, default=None,
+                   help="emulated motors damp after this long without a command (--sim; emulator default 100)")
     p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
@@ -162,6 +164,8 @@ class Run:
 
         args = self.args
         extra = ["--can-port", "0"] if args.bus == "can" else []
+        if args.motor_timeout_ms is not None:
+            extra += ["--motor-timeout-ms", str(args.motor_timeout_ms)]
         extero = None
         self.perception = None
         if args.odometry == "lidar" and args.perception == "inline":

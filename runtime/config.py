@@ -95,20 +95,24 @@ def _build(default: Any, data: dict[str, Any], where: str) -> Any:
     return replace(default, **kwargs)
 
 
+def config_from_dict(data: dict[str, Any], where: str = "config") -> RuntimeConfig:
+    """Defaults with the keys in ``data`` replaced, validated; raises ValueError naming the bad key."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: the config must be a JSON object")
+    cfg = _build(RuntimeConfig(), data, where)
+    cfg.validate()
+    return cfg
+
+
 def load_config(path: str | Path | None) -> RuntimeConfig:
     """Defaults, overridden by a JSON file if given; raises ValueError naming the bad key."""
     if path is None:
-        cfg = RuntimeConfig()
-    else:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read runtime config {path}: {e}") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: the config must be a JSON object")
-        cfg = _build(RuntimeConfig(), data, str(path))
-    cfg.validate()
-    return cfg
+        return config_from_dict({})
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read runtime config {path}: {e}") from None
+    return config_from_dict(data, str(path))
 
 
 def config_dict(cfg: RuntimeConfig) -> dict[str, Any]:

@@ -167,7 +167,7 @@ class HardwareEmulator:
         if cfg.can_port is not None:
             from sim_hw.can_motors import CanMotorBank, SocketcandServer
 
-            self.can_bank = CanMotorBank(robot, seed=cfg.seed, range_faults=False)
+            self.can_bank = CanMotorBank(robot, timeout_s=cfg.motor_timeout_ms / 1000.0, seed=cfg.seed, range_faults=False)
             self.can_server = SocketcandServer("127.0.0.1", cfg.can_port, motors=self.can_bank)
 
     # --- clock ------------------------------------------------------------------------------

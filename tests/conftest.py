@@ -1,7 +1,10 @@
 """Shared fixtures: real emulators on free loopback ports, real zenoh sessions."""
 from __future__ import annotations
 
+import json
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
@@ -22,6 +25,44 @@ def _wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
 def wait_for() -> Callable[[Callable[[], bool], float, str], None]:
     """``wait_for(predicate, timeout_s, what)``: poll until true, fail naming ``what``."""
     return _wait_for
+
+
+@dataclass(frozen=True)
+class SimRig:
+    """Timing slack for hardware-in-the-loop on this machine's two shared cores.
+
+    The emulator, the perception process, the runtime and pytest all compete there, and a loaded clean-clone
+    CI box stalls a thread for 50-100 ms now and then: the robot's defaults (stale joints after 50 ms, motors
+    that damp after 100 ms without a command) then fire although nothing is wrong with the code under test.
+    The rig keeps the order of the robot's safety chain (the runtime notices a stale input before the
+    motors give up on the runtime), with three times the room.
+    """
+
+    input_max_age_ms: float = 150.0
+    motor_timeout_ms: float = 300.0
+    overrun_ms: float = 20.0  # a tick late by a whole period (robot: 5 ms) ...
+    overruns_to_damp: int = 10  # ... ten times in a row (robot: 5) before the runtime damps
+
+    @property
+    def watchdogs(self) -> dict:
+        return {k: {"max_age_ms": self.input_max_age_ms, "action": "damp"} for k in ("joint_state", "imu")}
+
+    @property
+    def config(self) -> dict:
+        """The runtime config keys the rig changes."""
+        return {"watchdogs": self.watchdogs,
+                "safety": {"overrun_ms": self.overrun_ms, "overruns_to_damp": self.overruns_to_damp}}
+
+    def runtime_args(self, folder: Path) -> list[str]:
+        """``guidewalk-run --sim`` flags: a rig config file in ``folder`` and the emulator's motor timeout."""
+        path = folder / "rig.json"
+        path.write_text(json.dumps(self.config))
+        return ["--config", str(path), "--motor-timeout-ms", str(self.motor_timeout_ms)]
+
+
+@pytest.fixture(scope="session")
+def sim_rig() -> SimRig:
+    return SimRig()
 
 
 @pytest.fixture
@@ -72,16 +113,17 @@ def client_factory() -> Iterator[Callable]:
 class Hil:
     """The runtime's control loop against a real emulator subprocess (zenoh, or zenoh + socketcand CAN)."""
 
-    def __init__(self, prefix: str, bus: str = "zenoh"):
+    def __init__(self, prefix: str, bus: str = "zenoh", rig: SimRig = SimRig()):
         from drivers.joint_bus import CompositeJointBus
         from drivers.robot import ROBOT
         from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
-        from runtime.config import RuntimeConfig
+        from runtime.config import config_from_dict
         from runtime.control import ControlLoop
         from runtime.sim_link import start_emulator
 
-        self.cfg = RuntimeConfig()
-        self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=["--can-port", "0"] if bus == "can" else None)
+        self.cfg = config_from_dict(rig.config, "the HIL rig")
+        extra = ["--motor-timeout-ms", str(rig.motor_timeout_ms)] + (["--can-port", "0"] if bus == "can" else [])
+        self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=extra)
         keys = self.link.keys
         if bus == "can":
             from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
@@ -106,7 +148,8 @@ class Hil:
         from runtime.state_machine import Mode
 
         self.loop.request("stand")
-        _wait_for(lambda: self.loop.state.mode == Mode.STAND.value, 10, "STAND")
+        _wait_for(lambda: self.loop.state.mode in (Mode.STAND.value, Mode.DAMP.value), 20, "STAND")
+        assert self.loop.state.mode == Mode.STAND.value, f"damped on the way to STAND: {self.loop.state.faults}"
         self.link.control("release_harness")
 
     def close(self) -> None:

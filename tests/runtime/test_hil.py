@@ -11,7 +11,6 @@ import time
 import numpy as np
 import pytest
 
-from runtime.config import RuntimeConfig
 from runtime.state_machine import Mode
 
 
@@ -52,7 +51,7 @@ def test_killed_emulator_is_detected_as_stale_joints_and_damps(hil_factory, wait
     h = hil_factory("hilkill")
     h.stand()
     time.sleep(0.5)
-    max_age = RuntimeConfig().watchdogs.joint_state.max_age_ms / 1e3
+    max_age = h.cfg.watchdogs.joint_state.max_age_ms / 1e3
     h.link.child.kill()
     t_kill = time.monotonic()
     wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the emulator died")
@@ -63,9 +62,9 @@ def test_killed_emulator_is_detected_as_stale_joints_and_damps(hil_factory, wait
     assert max_age * 1e3 - 1 <= age_ms <= max_age * 1e3 + 20 + 5, fault
 
 
-def test_guidewalk_run_sim_writes_the_run_folder(tmp_path):
+def test_guidewalk_run_sim_writes_the_run_folder(tmp_path, sim_rig):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "6",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "6",
                            "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "no trained policy installed" in proc.stdout
@@ -102,12 +101,12 @@ def _runtime_output(run: subprocess.Popen, out) -> str:
     return f"\nruntime stdout: {stdout[-1500:]}\nstderr: {stderr[-1500:]}\nevents: {events[-3000:]}"
 
 
-def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path):
+def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path, sim_rig):
     from drivers.zenoh_link import free_port, loopback_endpoint
 
     endpoint = loopback_endpoint(free_port())
     out = tmp_path / "run"
-    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "40",
+    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "40",
                             "--out", str(out), "--no-status", "--teleop-endpoint", endpoint, "--prefix", "tele"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     teleop = [sys.executable, "-m", "runtime.teleop_cli", "--endpoint", endpoint, "--prefix", "tele", "--timeout", "60"]
@@ -132,7 +131,7 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path):
         refused = subprocess.run([*teleop, "goal", "2", "0", "0"], capture_output=True, text=True, timeout=60)
         assert refused.returncode == 1 and "no trained policy" in refused.stderr
         st = json.loads(subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=60).stdout)
-        assert st["state"] == "STAND"  # no state change from rejected requests
+        assert st["state"] == "STAND", f"{st}{_runtime_output(run, out)}"  # rejected requests change nothing
         stop = subprocess.run([*teleop, "estop"], capture_output=True, text=True, timeout=60)
         assert stop.returncode == 0
         run.wait(timeout=60)
@@ -144,13 +143,13 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path):
     assert s["final_state"] == "DAMP" and "e-stop" in s["faults"]
 
 
-def test_sd_notify_sequence_from_guidewalk_run(tmp_path):
+def test_sd_notify_sequence_from_guidewalk_run(tmp_path, sim_rig):
     """READY=1 after preflight, STATUS= while running, STOPPING=1 at the end, on a real AF_UNIX socket."""
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
     sock.settimeout(60)
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", "4",
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "4",
                              "--out", str(tmp_path / "run"), "--no-status"],
                             env={**__import__("os").environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -168,11 +167,11 @@ def test_sd_notify_sequence_from_guidewalk_run(tmp_path):
 
 
 @pytest.mark.parametrize("perception", ["process", "inline"])
-def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
+def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_rig):
     """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see,
     with the LiDAR chain in its own process (the default, over zenoh) or inside the runtime."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "course", "--odometry", "lidar",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "course", "--odometry", "lidar",
                            "--perception", perception, "--duration", "8", "--out", str(out), "--no-status"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -192,7 +191,7 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception):
     assert ext["health"]["depth"]["counters"]["decoded"] > 40  # 30 Hz depth over zenoh; fewer when loaded
 
 
-def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path):
+def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path, sim_rig):
     """WALK with an exported policy (a zero-action fixture: it holds the default pose at the hold gains the
     contract carries): observations from the ground-truth pose, scene heights and the emulated depth camera,
     inference every tick, then STAND once the goal's time budget (plus grace) is spent."""
@@ -209,7 +208,7 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path)
     contract = DEFAULT_CONTRACT.with_gains(ROBOT.hold_kp, ROBOT.hold_kd)
     policy = export_policy(net, tmp_path / "zero.pt", contract, provenance={"what": "zero-action test fixture"})
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--policy", str(policy),
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--policy", str(policy),
                            "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -50,12 +50,12 @@ def test_bad_io_config_is_rejected_with_the_key(tmp_path, io, match):
         load_config(path)
 
 
-def test_robot_path_stands_against_the_emulator(tmp_path):
+def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
     ep = loopback_endpoint(free_port())
     point_port, imu_port = _free_udp_ports(2)
     emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--endpoint", ep, "--can-port", "0",
                             "--xsens-pty", "--lidar-ports", str(point_port), str(imu_port), "--lidar-rate", "5000",
-                            "--harness", "--quiet", "--exit-with-parent"])
+                            "--motor-timeout-ms", str(sim_rig.motor_timeout_ms), "--harness", "--quiet", "--exit-with-parent"])
     session = open_session(connect=[ep])
     try:
         status = None
@@ -65,10 +65,10 @@ def test_robot_path_stands_against_the_emulator(tmp_path):
                 status = request(session, Keys().sim_control, {"op": "status"}, timeout_s=2.0)
             except TimeoutError:
                 assert time.monotonic() < deadline and emu.poll() is None, "emulator did not come up"
-        # the emulator, the perception service, the runtime and pytest share 2 cores here: the rig config
-        # allows the CAN replies 150 ms of silence before damping (the robot default is 50 ms). No depth
-        # frames are served: only WALK needs them, and rendering would take a core
-        cfg = {"watchdogs": {"joint_state": {"max_age_ms": 150.0, "action": "damp"}}, "io": {"can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
+        # the emulator, the perception service, the runtime and pytest share 2 cores here: the rig's slack
+        # (conftest.SimRig) for stale inputs, overruns and motor timeouts. No depth frames are served: only
+        # WALK needs them, and rendering would take a core
+        cfg = {**sim_rig.config, "io": {"can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
                                         "options": {"host": "127.0.0.1", "port": status["can_port"], "tcp_tune": True}}],
                       "ethercat": "zenoh", "imu": "xsens", "imu_device": status["xsens_device"],
                       "lidar_host": "127.0.0.1", "lidar_point_port": point_port, "lidar_imu_port": imu_port,
