@@ -3,10 +3,17 @@
 The student's observation (paper, appendix "Observation Terms for Student Policy") in three groups:
 - ``proprio`` (1-D): pose command (goal x, y in the base-yaw frame, heading error), base angular
   velocity, projected gravity, joint positions relative to the default, joint velocities, last
-  action, time left — each with its scale and clip below;
+  action, time left, gait clock — each with its scale and clip below;
 - ``height_scan`` (1, 17, 11): the shared sampler's encoding (``perception.height_scan``);
 - ``depth`` (1, 18, 32): the shared depth transform's output (``perception.depth``).
 Actions: 26 numbers in policy-joint order; joint target = default + action_scale * clip(action).
+
+The gait clock (sin, cos of 2 pi t / gait period, t counted from the start of WALK, the episode
+start in training) is not in the paper's table. It is there because the locomotion teacher is a
+residual on a phase-indexed reference gait: its actions depend on a phase that nothing else in the
+student's observation carries, and a student without it plateaued at imitating them (DAgger loss
+0.077, every rollout fell within 2 % of its path). The clock is a free-running function of time, so
+the robot computes it exactly as training did.
 
 ``assemble`` is the only code that builds an observation from measurements: the runtime calls it
 every tick and the training environments call it on their batched state, so the two cannot drift.
@@ -25,7 +32,7 @@ from drivers.robot import ROBOT, RobotDescription
 from perception.depth import DepthTransform
 from perception.height_scan import HeightScanGrid
 
-CONTRACT_VERSION = 1
+CONTRACT_VERSION = 2  # 2: the gait clock
 NUM_POLICY_JOINTS = 26
 _OWN_FIELDS = frozenset({"kp", "kd"})  # per-policy fields, bounded by check_robot instead of compared
 
@@ -46,6 +53,7 @@ PROPRIO_TERMS: tuple[Term, ...] = (
     Term("joint_vel", NUM_POLICY_JOINTS, 0.05, 10.0),
     Term("last_action", NUM_POLICY_JOINTS, 1.0, 10.0),
     Term("time_left", 1, 0.1, 10.0),  # seconds left for the current pose command
+    Term("gait_clock", 2, 1.0, 1.0),  # sin, cos of the gait phase (see the module docstring)
 )
 
 
@@ -69,6 +77,7 @@ class PolicyContract:
     # default time budget of a goal at distance d, as in training: d / nominal speed + margin, clipped
     nominal_speed_m_s: float = 0.5
     budget_margin_s: float = 4.0
+    gait_period_s: float = 0.8  # one gait cycle (two steps) of the teacher's reference gait
     quaternion: str = "wxyz"  # MuJoCo convention, everywhere
 
     @property
@@ -145,6 +154,10 @@ class PolicyContract:
         """Joint targets (policy joints) for an action."""
         return np.asarray(self.default_q) + self.action_scale * np.clip(action, -self.action_clip, self.action_clip)
 
+    def gait_phase(self, walk_steps: np.ndarray | int) -> np.ndarray:
+        """Gait phase in [0, 1) after ``walk_steps`` policy ticks of WALK (episode steps in training)."""
+        return (np.asarray(walk_steps, dtype=np.float64) * self.dt / self.gait_period_s) % 1.0
+
 
 DEFAULT_CONTRACT = PolicyContract()
 
@@ -160,17 +173,20 @@ def pose_command(base_xy: np.ndarray, base_yaw: np.ndarray, goal_xy: np.ndarray,
 
 def assemble(contract: PolicyContract, *, pose_cmd: np.ndarray, base_ang_vel: np.ndarray, projected_gravity: np.ndarray,
              joint_pos: np.ndarray, joint_vel: np.ndarray, last_action: np.ndarray, time_left: np.ndarray,
-             height_scan: np.ndarray, depth: np.ndarray, out: dict[str, np.ndarray] | None = None
-             ) -> dict[str, np.ndarray]:
+             walk_steps: np.ndarray, height_scan: np.ndarray, depth: np.ndarray,
+             out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """The student observation groups from batched measurements (B leading dimension everywhere).
 
     ``joint_pos``/``joint_vel`` are the 26 policy joints (absolute angles; the default is removed here),
+    ``walk_steps`` the policy ticks since WALK began (it sets the gait clock),
     ``height_scan`` the encoded (B, 187) scan, ``depth`` the transformed (B, 18, 32) image.
     ``out`` (preallocated float32 arrays) avoids allocation on the 50 Hz path.
     """
+    angle = 2.0 * np.pi * contract.gait_phase(walk_steps).reshape(-1, 1)
     values = {"pose_command": pose_cmd, "base_ang_vel": base_ang_vel, "projected_gravity": projected_gravity,
               "joint_pos": joint_pos - np.asarray(contract.default_q), "joint_vel": joint_vel,
-              "last_action": last_action, "time_left": time_left.reshape(-1, 1)}
+              "last_action": last_action, "time_left": time_left.reshape(-1, 1),
+              "gait_clock": np.concatenate([np.sin(angle), np.cos(angle)], -1)}
     b = base_ang_vel.shape[0]
     if out is None:
         out = {"proprio": np.empty((b, contract.proprio_size), np.float32),

@@ -272,6 +272,7 @@ class ControlLoop:
         if self.recorder is not None:
             self.recorder.record_tick(t=wake, state=sm.mode.value, q=q, targets=cmd.q, kp=cmd.kp,
                                       action=None if self.policy is None else self.policy.last_action,
+                                      obs=None if policy_targets is None else self.policy.proprio,
                                       lateness_ms=lateness * 1e3, observe_ms=(t_obs - wake) * 1e3,
                                       infer_ms=(t_inf - t_obs) * 1e3, send_ms=(t_send - t_inf) * 1e3,
                                       pose=st.pose, faults=st.faults[-1:] if st.faults else [])
@@ -303,9 +304,12 @@ class ControlLoop:
             self.sm.request("stand", t, js.q, "time budget exhausted")
             return None
         cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
-        n = len(self.policy.contract.joint_names)
+        contract = self.policy.contract
+        n = len(contract.joint_names)
+        # the gait clock runs on time since WALK began: a late tick does not slow the gait down
+        walk_steps = np.array([round((t - self._walk_started) / contract.dt)])
         action = self.policy.infer(pose_cmd=cmd, base_ang_vel=imu[2].gyro[None], projected_gravity=gravity[None],
                                    joint_pos=js.q[None, :n], joint_vel=js.qd[None, :n],
-                                   time_left=np.array([max(time_left, 0.0)]), height_scan=scan[1][None],
-                                   depth=depth[1][None])
+                                   time_left=np.array([max(time_left, 0.0)]), walk_steps=walk_steps,
+                                   height_scan=scan[1][None], depth=depth[1][None])
         return self.policy.targets(action)

@@ -30,7 +30,13 @@ class PolicyRunner:
                 self.policy(self._tensors["proprio"], self._tensors["height_scan"], self._tensors["depth"])
         return (time.perf_counter() - t0) / max(1, n) * 1e3
 
+    @property
+    def proprio(self) -> np.ndarray:
+        """The proprioceptive observation of the last inference (the flight recorder keeps it)."""
+        return self._obs["proprio"][0]
+
     def reset(self) -> None:
+        """At the start of WALK (an episode start in training): no last action."""
         self.last_action[:] = 0.0
 
     def infer(self, **measurements: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ TICK_SCHEMA = {
     "properties": {
         "t": {"type": "number", "description": "runtime clock, s"},
         "state": {"type": "string"},
-        "obs": {"description": "observation summary or full proprio vector"},
+        "obs": {"description": "the proprio vector the policy saw this tick (WALK), else null"},
         "action": {"type": "array", "items": {"type": ["number", "null"]}},
         "targets": {"type": "array", "items": {"type": ["number", "null"]}},
         "timings": {"type": "object", "description": "wake, observe, infer, send lateness, s",

@@ -341,10 +341,8 @@ class KuavoLocoEnv(VecEnv):
         states, sensors = self.backend.step(self.state, control)
         self.state[:] = states[:, -1]
         self._compute_state_views(states, sensors)
-        self.phase = (self.phase + cfg.policy_dt / cfg.gait_period) % 1.0
-        moving = np.abs(self.commands).max(1) > 0.05
-        self.phase[~moving] = 0.0
         self.episode_length_buf += 1
+        self._advance_phase()
         rewards, terminated = self._rewards()
         self._terminated = terminated
         time_out = self.episode_length_buf.numpy() >= self.episode_limit()
@@ -440,6 +438,11 @@ class KuavoLocoEnv(VecEnv):
         self.feet_vel[ids] = 0.0
         self.feet_height[ids] = 0.0
         self.ground_under_base[ids] = self.terrain.scene.height_at(self.base_pos[ids, 0], self.base_pos[ids, 1])
+
+    def _advance_phase(self) -> None:
+        """One policy step of the gait clock; it rests at phase 0 while the command is (near) zero."""
+        self.phase = (self.phase + self.cfg.policy_dt / self.cfg.gait_period) % 1.0
+        self.phase[np.abs(self.commands).max(1) <= 0.05] = 0.0
 
     def _observations(self) -> TensorDict:
         n = self.num_envs

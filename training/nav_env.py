@@ -126,6 +126,9 @@ class KuavoNavEnv(KuavoLocoEnv):
         self._obs_calls = 0
         self._depth = None
         cfg.rewards.validate(NAV_REWARD_TERMS)
+        if (cfg.env.gait_period, cfg.env.policy_dt) != (contract.gait_period_s, contract.dt):
+            raise ValueError(f"the env's gait period and step ({cfg.env.gait_period}, {cfg.env.policy_dt}) s must be "
+                             f"the contract's ({contract.gait_period_s}, {contract.dt}) s: the student's clock is the teacher's")
         env_cfg = replace(cfg.env, rewards=cfg.rewards, amp=False, spawn_yaw=cfg.spawn_yaw)
         super().__init__(env_cfg)
         self.dwa = DWA(cfg.dwa)
@@ -182,6 +185,11 @@ class KuavoNavEnv(KuavoLocoEnv):
     def episode_limit(self) -> np.ndarray:
         return self.budget_steps
 
+    def _advance_phase(self) -> None:
+        """The contract's free-running gait clock: the student sees it, so the teacher's reference runs
+        on it too (it does not rest while the guidance stops; at zero command the reference stands anyway)."""
+        self.phase = self.contract.gait_phase(self.episode_length_buf.numpy())
+
     def time_left(self) -> np.ndarray:
         return (self.budget_steps - self.episode_length_buf.numpy()) * self.cfg.policy_dt
 
@@ -237,7 +245,8 @@ class KuavoNavEnv(KuavoLocoEnv):
         pose_cmd = pose_command(self.base_pos[:, :2], self.yaw, self.goal[:, :2], self.goal[:, 2])
         student = assemble(self.contract, pose_cmd=pose_cmd, base_ang_vel=self.base_ang_vel, projected_gravity=self.gravity,
                            joint_pos=self.q[:, :NUM_ACTIONS], joint_vel=self.qd[:, :NUM_ACTIONS],
-                           last_action=self.student_action, time_left=self.time_left(), height_scan=scan,
+                           last_action=self.student_action, time_left=self.time_left(),
+                           walk_steps=self.episode_length_buf.numpy(), height_scan=scan,
                            depth=self._depth)
         policy = teacher_obs["policy"]
         extra = np.concatenate([pose_cmd, self.time_left()[:, None] * 0.1], 1).astype(np.float32)

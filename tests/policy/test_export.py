@@ -44,7 +44,7 @@ def test_wrong_joint_order_refuses(tmp_path):
 
 
 def test_wrong_observation_shape_refuses(tmp_path):
-    terms = (*DEFAULT_CONTRACT.proprio[:-1], Term("time_left", 2, 0.1, 10.0))
+    terms = (*DEFAULT_CONTRACT.proprio[:-1], Term("gait_clock", 3, 1.0, 1.0))
     bad = dataclasses.replace(DEFAULT_CONTRACT, proprio=terms)
     path = export_policy(StudentNet(bad), tmp_path / "p.pt", bad)
     with pytest.raises(ContractError) as e:
@@ -87,13 +87,15 @@ def test_assemble_layout_scales_and_clips():
     obs = assemble(c, pose_cmd=pose_command(np.zeros((b, 2)), np.zeros(b), np.array([[3.0, 1.0]] * b), np.full(b, 4.0)),
                    base_ang_vel=np.array([[0.0, 0.0, 100.0]] * b), projected_gravity=np.array([[0, 0, -1.0]] * b),
                    joint_pos=q, joint_vel=np.zeros((b, 26)), last_action=np.zeros((b, 26)), time_left=np.array([5.0, 1.0]),
-                   height_scan=np.full((b, 187), 1.8), depth=np.zeros((b, 18, 32)))
+                   walk_steps=np.array([0, 50]), height_scan=np.full((b, 187), 1.8), depth=np.zeros((b, 18, 32)))
     p = obs["proprio"]
     assert p.shape == (b, c.proprio_size) and p.dtype == np.float32
     np.testing.assert_allclose(p[0, :3], [3.0, 1.0, 4.0 - 2 * np.pi], atol=1e-6)  # heading wrapped to (-pi, pi]
     assert p[0, 5] == 10.0  # ang vel 100 * 0.25 clipped at 10
     assert p[1, 9 + 3] == pytest.approx(0.2) and p[0, 9 + 3] == 0.0
-    assert p[0, -1] == pytest.approx(0.5)
+    assert p[0, -3] == pytest.approx(0.5)
+    # the gait clock: phase 0 at WALK's first tick; 50 ticks (1 s) into a 0.8 s cycle is phase 0.25
+    np.testing.assert_allclose(p[:, -2:], [[0.0, 1.0], [1.0, 0.0]], atol=1e-6)
     assert obs["height_scan"].shape == (b, 1, 17, 11) and obs["depth"].shape == (b, 1, 18, 32)
 
 

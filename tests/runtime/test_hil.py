@@ -219,3 +219,15 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path,
     assert any(e["kind"] == "goal_timeout" for e in events), [e["kind"] for e in events]
     assert s["fell"] is False and s["inference_ms"]["p50"] is not None
     assert s["exteroception"]["health"]["depth"]["counters"]["decoded"] > 30
+    # the flight recorder keeps what the policy saw: its gait clock starts at phase 0 with WALK and runs on
+    # the tick clock (0.02 s per tick of a 0.8 s cycle), as the training env's does
+    from mcap.reader import make_reader
+
+    with open(out / "flight.mcap", "rb") as f:
+        ticks = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "tick"]
+    walked = [(t["t"], t["obs"]) for t in ticks if t.get("obs") is not None]
+    assert len(walked) > 50 and len(walked[0][1]) == contract.proprio_size
+    t0 = walked[0][0]
+    for t, obs in walked[:100]:
+        angle = 2 * np.pi * (round((t - t0) / 0.02) * 0.02 / 0.8)
+        np.testing.assert_allclose(obs[-2:], [np.sin(angle), np.cos(angle)], atol=1e-5)

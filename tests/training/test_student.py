@@ -49,8 +49,20 @@ def test_student_groups_follow_the_contract(env):
     for k in ("proprio", "height_scan", "depth", "teacher_action"):
         assert torch.isfinite(obs[k]).all(), k
     assert (obs["depth"] >= -0.5).all() and (obs["depth"] <= 0.5).all()
-    time_left = obs["proprio"][:, -1] / 0.1  # the last proprio term, scale 0.1
+    time_left = obs["proprio"][:, -3] / 0.1  # before the gait clock, scale 0.1
     assert torch.allclose(time_left, torch.as_tensor(env.time_left(), dtype=torch.float32), atol=1e-4)
+
+
+def test_student_clock_is_the_phase_of_the_teachers_reference(env):
+    """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
+    step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
+    for _ in range(12):
+        obs, *_ = env.step(torch.zeros(env.num_envs, 26))
+        angle = 2 * np.pi * torch.as_tensor(env.phase, dtype=torch.float32)
+        np.testing.assert_allclose(obs["proprio"][:, -2:], torch.stack([angle.sin(), angle.cos()], 1), atol=1e-5)
+    steps = env.episode_length_buf.numpy()
+    assert steps.max() >= 12
+    np.testing.assert_allclose(env.phase, (steps * 0.02 / 0.8) % 1.0, atol=1e-9)
 
 
 def test_depth_of_the_floor_matches_the_camera_geometry(env):
