@@ -96,6 +96,8 @@ class Run:
         self.trajectory: list[tuple[float, float, float, float]] = []
         self.t0 = time.monotonic()
         self.stop_reason = ""
+        self.extero = None
+        self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
 
     def event(self, kind: str, data: dict) -> None:
         self.events.append({"t": round(time.monotonic() - self.t0, 3), "kind": kind, **data})
@@ -147,6 +149,9 @@ class Run:
             return await self.supervise(loop, goal)
         finally:
             self.notifier.stopping()
+            # scored before the shutdown damp: a damped robot sags while the map lags behind it (on a loaded
+            # box the run folder took long enough for that to read as 12 cm of height-scan error)
+            self.extero_final = self.final_extero_report()
             loop.request("damp", "shutdown")
             await asyncio.sleep(0.1)
             loop.stop()
@@ -353,6 +358,15 @@ class Run:
         self.event("stop", {"reason": self.stop_reason})
         return 0 if not loop.state.fell else 1
 
+    def final_extero_report(self) -> dict | None:
+        if self.extero is None:
+            return None
+        try:
+            return self.extero_report()
+        except Exception as e:  # noqa: BLE001 - scoring must not stop the shutdown
+            log.warning("exteroception report failed: %s", e)
+            return {"error": str(e)}
+
     def extero_report(self) -> dict:
         """Odometry against ground truth and the height scan the policy would see against the scene."""
         from sim_hw.scenes import build_scene  # sim-only scoring
@@ -410,7 +424,7 @@ class Run:
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
                    "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
-                   "exteroception": None if self.extero is None else self.extero_report(),
+                   "exteroception": self.extero_final,
                    "joint_bus": self.bus_report(loop)}
         if self.args.sim and len(traj):
             from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene

@@ -69,18 +69,35 @@ class BehaviourCloning:
 
 
 class PPOBC(PPO):
-    """PPO + bc_coef * BC. ``bc_coef = 0`` is the "w/o loco. teacher" ablation (RL objective only)."""
+    """PPO + bc_coef * BC. ``bc_coef = 0`` is the "w/o loco. teacher" ablation (RL objective only).
 
-    def __init__(self, actor, critic, storage, bc_coef: float = 0.2, **kwargs) -> None:
+    ``critic_warmup_updates``: the first updates of this process train only the critic, the actor
+    frozen. Stage 2 starts from a distilled actor and a fresh critic, and the fresh critic's advantages
+    are noise: on the CPU preset, 30 iterations of PPO + BC from the start (lr 1e-3) took a Stage-1
+    student that reached 56 % of the obstacle-field goals to falling in every episode.
+    """
+
+    def __init__(self, actor, critic, storage, bc_coef: float = 0.2, critic_warmup_updates: int = 0,
+                 **kwargs) -> None:
         kwargs.pop("symmetry_cfg", None)
         super().__init__(actor, critic, storage, **kwargs)
         self.bc_coef = bc_coef
         self.symmetry = BehaviourCloning(bc_coef) if bc_coef > 0 else None
+        self.critic_warmup_updates = critic_warmup_updates
+        self.updates_done = 0
         self.update_times: list[float] = []
 
     def update(self) -> dict[str, float]:
         t0 = time.perf_counter()
-        losses = super().update()
+        warming = self.updates_done < self.critic_warmup_updates
+        for p in self.actor.parameters():
+            p.requires_grad_(not warming)
+        try:
+            losses = super().update()
+        finally:
+            for p in self.actor.parameters():
+                p.requires_grad_(True)
+        self.updates_done += 1
         self.update_times.append(time.perf_counter() - t0)
         if "symmetry" in losses:
             losses["bc"] = losses.pop("symmetry")

@@ -36,12 +36,13 @@ ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
 PRESETS: dict[str, dict] = {
     "smoke": {"envs": 8, "levels": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2,
                                          teacher_rounds=1),
-              "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2},
+              "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2, "lr": 1e-3, "critic_warmup": 1},
+    # cpu: a tenth of the paper's learning rate and 20 critic-only updates first (see training.finetune.PPOBC)
     "cpu": {"envs": 128, "levels": 3, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
-            "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4},
+            "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4, "lr": 1e-4, "critic_warmup": 20},
     "paper": {"envs": 2048, "levels": 10, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
                                                                  batch_size=12288, updates_per_round=20),
-              "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4},
+              "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4, "lr": 1e-3, "critic_warmup": 0},
 }
 
 
@@ -92,9 +93,9 @@ def stage2_config(preset: str, bc_coef: float) -> dict:
     return {
         "num_steps_per_env": p["steps"], "save_interval": 10 ** 9,
         "obs_groups": {"actor": ["proprio"], "critic": ["critic"]},
-        "algorithm": {"class_name": "training.finetune:PPOBC", "bc_coef": bc_coef,
+        "algorithm": {"class_name": "training.finetune:PPOBC", "bc_coef": bc_coef, "critic_warmup_updates": p["critic_warmup"],
                       "num_learning_epochs": p["epochs"], "num_mini_batches": p["minibatches"], "clip_param": 0.2,
-                      "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005, "learning_rate": 1e-3,
+                      "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0, "entropy_coef": 0.005, "learning_rate": p["lr"],
                       "max_grad_norm": 1.0, "schedule": "adaptive", "desired_kl": 0.01},
         "actor": {"class_name": "training.finetune:StudentActor", "hidden_dims": list(HIDDEN), "activation": "elu",
                   "obs_normalization": False,

@@ -143,15 +143,22 @@ def test_bc_term_pulls_the_actor_to_the_teacher(env):
         with torch.no_grad():
             return torch.nn.functional.mse_loss(alg.actor(probe), probe["teacher_action"]).item()
 
+    def rollout_and_update(obs):
+        for _ in range(6):
+            with torch.inference_mode():
+                actions = alg.act(obs)
+            obs, rew, dones, extras = env.step(actions)
+            alg.process_env_step(obs, rew, dones, extras)
+        alg.compute_returns(obs)
+        return obs, alg.update()
+
     before = error()
-    obs = probe
-    for _ in range(6):
-        with torch.inference_mode():
-            actions = alg.act(obs)
-        obs, rew, dones, extras = env.step(actions)
-        alg.process_env_step(obs, rew, dones, extras)
-    alg.compute_returns(obs)
-    losses = alg.update()
+    critic_before = [p.detach().clone() for p in alg.critic.parameters()]
+    assert alg.critic_warmup_updates == 1  # the smoke preset's: the first update trains the critic only
+    obs, _ = rollout_and_update(probe)
+    assert error() == pytest.approx(before, abs=1e-9)
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, alg.critic.parameters()))
+    _, losses = rollout_and_update(obs)
     assert "bc" in losses and losses["bc"] > 0.5
     assert error() < before - 1e-3
 
