@@ -22,7 +22,7 @@ import numpy as np
 from drivers.robot import ROBOT
 from runtime.config import RuntimeConfig, config_dict, load_config
 from runtime.control import ControlLoop, Goal
-from runtime.state_machine import Mode
+from runtime.state_machine import NO_POLICY, Mode
 
 log = logging.getLogger("guidewalk")
 
@@ -39,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")
     p.add_argument("--policy", type=Path, default=None, help=f"exported student (default {DEFAULT_POLICY.name} if installed)")
+    p.add_argument("--stand-only", action="store_true",
+                   help="load no policy, never WALK (bring-up, and HIL of the safety chain)")
     p.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
@@ -73,10 +75,13 @@ def parse_goal(text: str | None) -> tuple[float, float, float] | None:
     return x, y, yaw
 
 
-def load_student(path: Path | None):
-    """The exported student, verified; None (STAND only) when none is installed."""
+def load_student(path: Path | None, stand_only: bool = False):
+    """The exported student, verified; None (STAND only) when none is installed or asked for."""
     from policy.export import ContractError, load_policy
 
+    if stand_only:
+        print("guidewalk-run: --stand-only: no policy loaded, STAND only.")
+        return None
     target = path or DEFAULT_POLICY
     if path is None and not target.exists():
         print("guidewalk-run: no trained policy installed (policy/weights/student.pt is absent): STAND only.")
@@ -112,7 +117,7 @@ class Run:
 
         args = self.args
         goal = parse_goal(args.goal)
-        policy = load_student(args.policy)
+        policy = load_student(args.policy, args.stand_only)
         runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
         from drivers.zenoh_link import DEFAULT_TELEOP_PORT, loopback_endpoint, open_session
 
@@ -251,7 +256,7 @@ class Run:
                 return True, "e-stop"
             if req.op == "goal":
                 if loop.policy is None:
-                    return False, "no trained policy installed: STAND only"
+                    return False, NO_POLICY
                 budget = req.time_budget_s or self.default_budget(loop, req.x, req.y)
                 loop.set_goal(Goal(req.x, req.y, req.yaw, budget, time.monotonic()))
                 loop.request("walk", f"teleop goal from {req.client}")
@@ -261,7 +266,7 @@ class Run:
                 loop.request("stand", f"cancel from {req.client}")
                 return True, "goal cancelled"
             if req.op == "walk" and loop.policy is None:
-                return False, "no trained policy installed: STAND only"
+                return False, NO_POLICY
             loop.request(req.op, f"teleop {req.client}")
             return True, f"{req.op} queued for the next tick"
 
@@ -482,6 +487,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         parse_goal(args.goal)
+        if args.stand_only and (args.policy is not None or args.goal is not None):
+            raise ValueError("--stand-only excludes --policy and --goal")
     except ValueError as e:
         print(f"guidewalk-run: {e}", file=sys.stderr)
         return 2

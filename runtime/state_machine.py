@@ -16,6 +16,7 @@ from drivers.robot import ROBOT, RobotDescription
 from runtime.config import RuntimeConfig
 
 NUM_POLICY = 26
+NO_POLICY = "no trained policy armed (none installed, or --stand-only): STAND only"
 
 
 class Mode(str, Enum):
@@ -71,7 +72,7 @@ class StateMachine:
             return True, f"already {m.value}"
         if op == "walk":
             if not self.policy_available:
-                return False, "no trained policy installed: STAND only"
+                return False, NO_POLICY
             if m != Mode.STAND:
                 return False, f"walk needs STAND, the robot is in {m.value}"
             self._enter(Mode.WALK, t, reason or "walk requested")

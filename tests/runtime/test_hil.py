@@ -64,10 +64,10 @@ def test_killed_emulator_is_detected_as_stale_joints_and_damps(hil_factory, wait
 
 def test_guidewalk_run_sim_writes_the_run_folder(tmp_path, sim_rig):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "6",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "6",
                            "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "no trained policy installed" in proc.stdout
+    assert "--stand-only: no policy loaded, STAND only" in proc.stdout
     s = json.loads((out / "summary.json").read_text())
     for key in ("ticks", "overruns", "lateness_ms", "inference_ms", "sensor_to_command_ms", "final_state", "fell",
                 "goal_reached", "time_to_goal_s", "path_length_m", "min_obstacle_distance_m"):
@@ -91,6 +91,9 @@ def test_bad_config_is_rejected(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--goal", "1,nan,0"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "finite" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--stand-only", "--goal", "1,0,0"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--stand-only excludes" in proc.stderr
 
 
 def _runtime_output(run: subprocess.Popen, out) -> str:
@@ -106,7 +109,7 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path, sim
 
     endpoint = loopback_endpoint(free_port())
     out = tmp_path / "run"
-    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "40",
+    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "40",
                             "--out", str(out), "--no-status", "--teleop-endpoint", endpoint, "--prefix", "tele"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     teleop = [sys.executable, "-m", "runtime.teleop_cli", "--endpoint", endpoint, "--prefix", "tele", "--timeout", "60"]
@@ -149,7 +152,7 @@ def test_sd_notify_sequence_from_guidewalk_run(tmp_path, sim_rig):
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
     sock.settimeout(60)
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--duration", "4",
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "4",
                              "--out", str(tmp_path / "run"), "--no-status"],
                             env={**__import__("os").environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -77,7 +77,7 @@ def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
         path.write_text(json.dumps(cfg))
         out = tmp_path / "run"
         proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(path), "--duration", "6",
-                               "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
+                               "--stand-only", "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr[-3000:]
         s = json.loads((out / "summary.json").read_text())
         events = json.loads((out / "events.json").read_text())
