@@ -181,7 +181,9 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
     s = json.loads((out / "summary.json").read_text())
     ext = s["exteroception"]
     assert s["fell"] is False
-    assert ext["health"]["terrain"]["scans"] > 15  # 10 Hz frames for ~8 s; a loaded machine (clean-clone CI) drops some
+    # 10 Hz frames for ~8 s: quiet runs map 60-75 of them, one beside a training run 10 (the chain skips
+    # frames it cannot keep up with)
+    assert ext["health"]["terrain"]["scans"] > 8, ext
     # standing at the course's start (the wall and post 2.5-4.5 m ahead pin x and y; an open floor would not):
     # in its own process the runs gave 1.0-2.2 cm odometry error and 1.4-3.0 cm height-scan RMSE at the
     # emulator's 60k pts/s. Inline, sharing the runtime's GIL, most scans come out degenerate and the error
@@ -189,9 +191,16 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
     assert np.isfinite(ext["odometry_error_m"]) and np.isfinite(ext["height_scan_rmse_m"])
     if perception == "process":
         assert ext["odometry_error_m"] < 0.1
-        # the height scan is scored, not bounded: one clean-clone CI run on a loaded box gave 12 cm (runs on a
-        # quiet one: 1.4-3.0 cm), so the 3 cm does not hold end to end on every run yet
-    assert ext["health"]["depth"]["counters"]["decoded"] > 40  # 30 Hz depth over zenoh; fewer when loaded
+        # the bound for flat ground (the course's start), while the robot stands. The terrain prior
+        # anchors the unseen cells (~80 % of the scan) at the nominal standing height under the base, so a
+        # robot that damped and sagged 9 cm reads ~12 cm off: on a loaded box a stale input (joint state
+        # late by over the rig's 150 ms) can damp it, and then only the odometry is held to a bound
+        stood = s["faults"] == []  # (final_state is DAMP after any run: the shutdown damps)
+        if stood:
+            assert ext["height_scan_rmse_m"] < 0.03, ext
+        else:
+            assert all(f.startswith("stale input") for f in s["faults"]), s["faults"]
+    assert ext["health"]["depth"]["counters"]["decoded"] > 20  # 30 Hz depth over zenoh: ~240 quiet, 38 loaded
 
 
 def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path, sim_rig):
