@@ -61,6 +61,17 @@ class Rig:
     def ask_raw(self, payload: bytes) -> dict[str, Any]:
         return query(self.client, self.keys.teleop, payload, timeout_s=5.0)
 
+    def wait_for_route(self, timeout_s: float = 30.0) -> None:
+        """Ask status until the server answers: a fresh session's first query can find no route yet
+        (one clean-clone CI run on a loaded box got no reply within 5 s)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                assert self.ask({"op": "status", "client": "warm", "seq": 0})["accepted"]
+                return
+            except TimeoutError:
+                assert time.monotonic() < deadline, "the teleop server never answered"
+
 
 @pytest.fixture
 def rig() -> Iterator[Rig]:
@@ -188,7 +199,7 @@ def test_rate_limit_rejects_a_burst_but_estop_goes_through(rig: Rig) -> None:
 
 def test_estop_jumps_the_queue(rig: Rig) -> None:
     rig.goal_delay_s = 0.3
-    assert rig.ask({"op": "status", "client": "warm", "seq": 0})["accepted"]  # route is up
+    rig.wait_for_route()
     def send(body: dict[str, Any]) -> Any:
         return rig.client.get(rig.keys.teleop, timeout=5.0,
                               payload=wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, body), 1))
