@@ -27,6 +27,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from drivers.robot import ROBOT
+from policy.contract import DEFAULT_CONTRACT
 from perception.height_scan import HeightScanGrid
 from sim_hw.mjcf import build_mjcf, home_qpos
 from training.physics_backend import RolloutBackend
@@ -75,7 +76,7 @@ class EnvConfig:
     spawn_yaw: float = 0.3  # rad, half-range of the heading at reset
     action_clip: float = 10.0
     arms_active: bool = False
-    gait_period: float = 0.8
+    gait_period: float = DEFAULT_CONTRACT.gait_period_s  # the student's gait clock runs on the same period
     seed: int = 0
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
