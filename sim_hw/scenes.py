@@ -14,7 +14,7 @@ from __future__ import annotations
 import inspect
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Callable, Literal
 
@@ -292,6 +292,13 @@ class Scene:
             raise ValueError(f"scene {self.name}: extent must be (xmin < xmax, ymin < ymax), got {self.extent}")
 
     # ---- terrain height -------------------------------------------------------------------------------
+
+    @cached_property
+    def walkable(self) -> "Scene":
+        """This scene without its obstacles: the ground a locomotion controller steps on. The locomotion
+        teacher's privileged height scan reads it (navigation, not the legs, deals with obstacles)."""
+        return replace(self, name=f"{self.name}_walkable", boxes=tuple(b for b in self.boxes if b.kind != "obstacle"),
+                       cylinders=tuple(c for c in self.cylinders if c.kind != "obstacle"))
 
     @cached_property
     def _tables(self) -> _Tables:

@@ -448,7 +448,7 @@ class KuavoLocoEnv(VecEnv):
     def _observations(self) -> TensorDict:
         n = self.num_envs
         clock = np.stack([np.sin(2 * np.pi * self.phase), np.cos(2 * np.pi * self.phase)], 1)
-        heights = self.scan_grid.sample(self.terrain.scene.height_at, self.base_pos, self.yaw)
+        heights = self.scan_grid.sample(self.terrain.scene.walkable.height_at, self.base_pos, self.yaw)
         scan = self.scan_grid.encode(self.base_pos[:, 2], heights)
         v = self.backend.variant_of_env
         dyn = self.variant_params[v].copy()

@@ -211,7 +211,12 @@ class KuavoNavEnv(KuavoLocoEnv):
     def _update_guidance(self) -> None:
         pose = np.stack([self.base_pos[:, 0], self.base_pos[:, 1], self.yaw], 1)
         if self.nav.navigation_guidance:
-            vel = np.stack([self.base_lin_vel[:, 0], self.base_ang_vel[:, 2]], 1)
+            # The dynamic window is centred on the last command, not on the measured body velocity: a
+            # walking humanoid's forward and yaw rates swing by +-0.5 m/s and +-1 rad/s within a stride,
+            # so a window on the measurement jumps from call to call, often with nothing admissible, and
+            # the guidance chattered between a stop and full speed (0 -> 0.98 -> 0 m/s in 0.2 s). The
+            # teacher tracks the command; the window bounds how fast the command may change.
+            vel = self.commands[:, :2].copy()
             circles = self._circles[self.level, self.tile_type]
             mask = self._circle_mask[self.level, self.tile_type]
             v, w = self.dwa(torch.from_numpy(pose), torch.from_numpy(vel), torch.from_numpy(self.goal[:, :2]),
