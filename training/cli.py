@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--teacher", type=Path, help="locomotion-teacher checkpoint: score the composite teacher")
     v.add_argument("--envs", type=int, default=64, help="robots per scene")
     v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--level", type=int, default=1, help="terrain difficulty level")
+    v.add_argument("--level", type=int, default=1,
+                   help="terrain difficulty: a level of the training curriculum (0 = easiest)")
     v.add_argument("--name", default="ours", help="row name in the table")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     args = p.parse_args(argv)

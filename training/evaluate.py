@@ -38,6 +38,17 @@ PAPER_TABLE1 = {  # GuideWalk, paper Table 1
     "T": 15.51, "NSR": 99.0, "PO": 0.65, "flat": 100.0, "stairs_up": 96.8, "stairs_down": 98.5,
     "slope_up": 98.8, "slope_down": 96.9, "beam": 99.8}
 JOINT_ACC_STEPS = 400
+# Difficulty levels are those of the training curriculum (the teacher's TerrainConfig): level l of a
+# scene has the terrain parameters of curriculum level l, difficulty l / (EVAL_LEVELS - 1).
+EVAL_LEVELS = TerrainConfig().levels
+
+
+def difficulty(level: int) -> float:
+    """Difficulty in [0, 1] of evaluation ``level``; refuses a level the curriculum does not have."""
+    if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < EVAL_LEVELS:
+        raise ValueError(f"level must be an integer in [0, {EVAL_LEVELS - 1}] (the training curriculum's "
+                         f"levels), got {level!r}")
+    return level / (EVAL_LEVELS - 1)
 
 
 def gain_blend_of(policy: LoadedPolicy) -> float:
@@ -74,10 +85,11 @@ class Subject:
 
 def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, spawn_yaw: float = 0.5,
                same_start: bool = False) -> KuavoNavEnv:
+    difficulty(level)
     cfg = NavConfig(spawn_yaw=spawn_yaw)
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
-                      terrain=TerrainConfig(types=(scene,), levels=level + 1), residual_reference=residual,
+                      terrain=TerrainConfig(types=(scene,), levels=EVAL_LEVELS), residual_reference=residual,
                       dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
     env = KuavoNavEnv(cfg)
     if subject.teacher is not None:
@@ -146,6 +158,7 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     torch.set_num_threads(1)
     subject = Subject.composite_teacher(policy_path) if teacher else Subject.student(policy_path)
     result: dict = {"policy": str(policy_path), "name": name, "envs": envs, "seed": seed, "level": level,
+                    "difficulty": difficulty(level),
                     "subject": "composite teacher" if teacher else "student", "provenance": subject.provenance}
     accs = []
     for scene in tqdm(SCENES, desc=f"eval[{name}]", unit="scene"):
@@ -167,7 +180,9 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     if out:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
-        (out / "eval.md").write_text(table([result]) + "\n" + outcome_table(result))
+        scope = (f"Level {level} of {EVAL_LEVELS} (difficulty {difficulty(level):.2f}), {envs} robots per scene, "
+                 f"seed {seed}.\n\n")
+        (out / "eval.md").write_text(scope + table([result]) + "\n" + outcome_table(result))
     return result
 
 

@@ -180,6 +180,19 @@ def test_obstacle_layout_is_seeded_and_respects_gaps():
             assert others.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= 0.5 - 1e-9
 
 
+def test_walkable_ground_drops_the_obstacles_and_keeps_the_terrain():
+    ramp = Box("ramp", (0.0, 0.0, 0.0), (1.0, 1.0, 0.1), (0.0, 0.2, 0.0))
+    post, column = Box("post", (2.0, 0.0, 0.5), (0.2, 0.2, 0.5), kind="obstacle"), Cylinder("c", (-2.0, 0.0), 0.3, 1.0)
+    scene = custom([ramp, post], [column])
+    ground = scene.walkable
+    assert ground.obstacles() == () and ground.boxes == (ramp,) and ground.name == "custom_walkable"
+    assert scene.height_at(2.0, 0.0) == pytest.approx(1.0) and ground.height_at(2.0, 0.0) == 0.0
+    assert scene.height_at(-2.0, 0.0) == pytest.approx(1.0) and ground.height_at(-2.0, 0.0) == 0.0
+    x, y = np.meshgrid(np.linspace(-1.2, 1.2, 25), np.linspace(-1.2, 1.2, 25))
+    np.testing.assert_array_equal(ground.height_at(x, y), scene.height_at(x, y))  # the ramp is ground
+    assert scene.walkable is ground  # built once
+
+
 def footprint_points(o: Box | Cylinder, n: int = 25) -> np.ndarray:
     """Points filling an obstacle footprint, boundary included."""
     u, v = (g.ravel() for g in np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n)))

@@ -53,6 +53,36 @@ def test_student_groups_follow_the_contract(env):
     assert torch.allclose(time_left, torch.as_tensor(env.time_left(), dtype=torch.float32), atol=1e-4)
 
 
+def test_teacher_scans_the_walkable_ground_and_the_student_the_obstacles_too(env):
+    """The locomotion teacher never met obstacles in training (the guidance steers round them): its
+    privileged scan reads the walkable ground, while the student's scan, like the robot's elevation map,
+    holds whatever stands there."""
+    obs = env.get_observations()
+    offset = 0
+    for term in env.terms:
+        if term.name == "height_scan":
+            break
+        offset += term.dim
+    scene = env.terrain.scene
+    assert scene.obstacles() and not scene.walkable.obstacles()
+    ground = env.scan_grid.sample(scene.walkable.height_at, env.base_pos, env.yaw)
+    expected = env.scan_grid.encode(env.base_pos[:, 2], ground)
+    np.testing.assert_allclose(obs["policy"][:, offset:offset + term.dim], expected, atol=1e-6)
+    # a robot in front of an obstacle: only the student's scan sees it
+    cx, cy, _ = scene.obstacle_circles()[0]
+    kept = env.base_pos.copy(), env.yaw.copy()
+    env.base_pos[0, :2], env.yaw[0] = (cx - 0.6, cy), 0.0
+    moved = env._observations()
+    pos, yaw = env.base_pos[:1], env.yaw[:1]
+    full = env.scan_grid.encode(pos[:, 2], env.scan_grid.sample(scene.height_at, pos, yaw))[0]
+    walk = env.scan_grid.encode(pos[:, 2], env.scan_grid.sample(scene.walkable.height_at, pos, yaw))[0]
+    assert np.abs(full - walk).max() > 0.3
+    np.testing.assert_allclose(moved["policy"][0, offset:offset + term.dim], walk, atol=1e-6)
+    student = moved["height_scan"][0].reshape(-1).numpy()
+    assert np.abs(student - full).max() < 0.5 * np.abs(student - walk).max()
+    env.base_pos[:], env.yaw[:] = kept
+
+
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
     """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
     step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
@@ -171,12 +201,33 @@ def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
     for k in ("NSR", "PO", "flat", "beam", "joint_acc", "smoothness"):
         assert k in result
     assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
-    assert (tmp_path / "eval" / "eval.md").read_text().startswith("| Method |")
+    assert (tmp_path / "eval" / "eval.md").read_text().startswith("Level 0 of 5 (difficulty 0.00), 2 robots")
     assert "| scene | arrived | fell |" in (tmp_path / "eval" / "eval.md").read_text()
     for o in result["outcomes"].values():  # every episode ended one way or another
         assert math.isclose(o["arrived"] + o["fell"] + o["collided"] + o["timed_out"], 100.0)
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["name"] == "ours"
     assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000
+
+
+def test_eval_levels_are_the_training_curriculums(teacher_ckpt):
+    from sim_hw.scenes import build_scene
+    from training.evaluate import EVAL_LEVELS, Subject, _scene_env, difficulty
+    from training.terrain import TerrainConfig, level_params
+
+    curriculum = TerrainConfig()
+    assert EVAL_LEVELS == curriculum.levels and difficulty(0) == 0.0 and difficulty(EVAL_LEVELS - 1) == 1.0
+    for bad in (-1, EVAL_LEVELS, 1.5, True):
+        with pytest.raises(ValueError, match="level must be an integer"):
+            difficulty(bad)
+    # robots evaluated at level 1 climb the curriculum's level-1 stairs (5 cm rises), not its hardest
+    env = _scene_env("stairs_up", 1, 0, 1, Subject.composite_teacher(teacher_ckpt))
+    expected = build_scene("stairs_up", **level_params("stairs_up", 1, curriculum.levels, curriculum.tile_width))
+    ox, oy = env.terrain.origins[1, 0]
+    x = np.linspace(0.0, 7.0, 400)
+    assert env.terrain.scene.height_at(ox + x, np.full_like(x, oy)).max() == pytest.approx(
+        expected.height_at(x, np.zeros_like(x)).max())
+    assert np.hypot(*(env.base_pos[0, :2] - (ox, oy))) < 0.5
+    env.close()
 
 
 def test_eval_scores_the_composite_teacher_on_the_same_scenes(teacher_ckpt):
