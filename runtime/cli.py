@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.robot import ROBOT
-from runtime.config import RuntimeConfig, config_dict, load_config
+from runtime.config import DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config, with_desktop_rig
 from runtime.control import ControlLoop, Goal
 from runtime.state_machine import NO_POLICY, Mode
 
@@ -46,6 +46,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
     p.add_argument("--motor-timeout-ms", type=float, default=None,
                    help="emulated motors damp after this long without a command (--sim; emulator default 100)")
+    p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
+                   help="--sim timing: the robot's watchdogs (default), or the slack a shared desktop needs "
+                        "(stale inputs after 150 ms, overruns of 20 ms ten in a row, emulated motors time out after 300 ms)")
     p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
@@ -174,8 +177,11 @@ class Run:
 
         args = self.args
         extra = ["--can-port", "0"] if args.bus == "can" else []
-        if args.motor_timeout_ms is not None:
-            extra += ["--motor-timeout-ms", str(args.motor_timeout_ms)]
+        motor_timeout_ms = args.motor_timeout_ms
+        if motor_timeout_ms is None and args.rig == "desktop":
+            motor_timeout_ms = DESKTOP_RIG_MOTOR_TIMEOUT_MS
+        if motor_timeout_ms is not None:
+            extra += ["--motor-timeout-ms", str(motor_timeout_ms)]
         extero = None
         self.perception = None
         if args.odometry == "lidar" and args.perception == "inline":
@@ -486,6 +492,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_config(args.config)
+        if args.rig == "desktop":
+            if not args.sim:
+                raise ValueError("--rig desktop is for --sim: the robot runs with the robot's watchdogs")
+            cfg = with_desktop_rig(cfg)
         parse_goal(args.goal)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")

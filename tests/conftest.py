@@ -1,10 +1,8 @@
 """Shared fixtures: real emulators on free loopback ports, real zenoh sessions."""
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
@@ -12,6 +10,7 @@ import pytest
 import sim_hw  # noqa: F401  (picks MuJoCo's offscreen GL backend before anything imports mujoco)
 
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
+from runtime.config import DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS
 
 
 def _wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
@@ -29,35 +28,24 @@ def wait_for() -> Callable[[Callable[[], bool], float, str], None]:
 
 @dataclass(frozen=True)
 class SimRig:
-    """Timing slack for hardware-in-the-loop on this machine's two shared cores.
+    """The desktop rig's timing slack (``runtime.config.DESKTOP_RIG``, ``guidewalk-run --rig desktop``) for
+    hardware-in-the-loop on this machine's two shared cores, where the emulator, the perception process,
+    the runtime and pytest all compete."""
 
-    The emulator, the perception process, the runtime and pytest all compete there, and a loaded clean-clone
-    CI box stalls a thread for 50-100 ms now and then: the robot's defaults (stale joints after 50 ms, motors
-    that damp after 100 ms without a command) then fire although nothing is wrong with the code under test.
-    The rig keeps the order of the robot's safety chain (the runtime notices a stale input before the
-    motors give up on the runtime), with three times the room.
-    """
-
-    input_max_age_ms: float = 150.0
-    motor_timeout_ms: float = 300.0
-    overrun_ms: float = 20.0  # a tick late by a whole period (robot: 5 ms) ...
-    overruns_to_damp: int = 10  # ... ten times in a row (robot: 5) before the runtime damps
-
-    @property
-    def watchdogs(self) -> dict:
-        return {k: {"max_age_ms": self.input_max_age_ms, "action": "damp"} for k in ("joint_state", "imu")}
+    input_max_age_ms: float = DESKTOP_RIG["watchdogs"]["joint_state"]["max_age_ms"]
+    motor_timeout_ms: float = DESKTOP_RIG_MOTOR_TIMEOUT_MS
+    overrun_ms: float = DESKTOP_RIG["safety"]["overrun_ms"]
+    overruns_to_damp: int = DESKTOP_RIG["safety"]["overruns_to_damp"]
 
     @property
     def config(self) -> dict:
-        """The runtime config keys the rig changes."""
-        return {"watchdogs": self.watchdogs,
-                "safety": {"overrun_ms": self.overrun_ms, "overruns_to_damp": self.overruns_to_damp}}
+        """The runtime config keys the rig changes (for in-process loops)."""
+        return DESKTOP_RIG
 
-    def runtime_args(self, folder: Path) -> list[str]:
-        """``guidewalk-run --sim`` flags: a rig config file in ``folder`` and the emulator's motor timeout."""
-        path = folder / "rig.json"
-        path.write_text(json.dumps(self.config))
-        return ["--config", str(path), "--motor-timeout-ms", str(self.motor_timeout_ms)]
+    @property
+    def runtime_args(self) -> list[str]:
+        """``guidewalk-run --sim`` flags."""
+        return ["--rig", "desktop"]
 
 
 @pytest.fixture(scope="session")

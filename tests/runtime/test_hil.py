@@ -13,7 +13,7 @@ import pytest
 
 def test_guidewalk_run_sim_writes_the_run_folder(tmp_path, sim_rig):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "6",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--stand-only", "--scene", "flat", "--duration", "6",
                            "--out", str(out), "--no-status"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "--stand-only: no policy loaded, STAND only" in proc.stdout
@@ -43,6 +43,9 @@ def test_bad_config_is_rejected(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--stand-only", "--goal", "1,0,0"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--stand-only excludes" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--rig", "desktop"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--rig desktop is for --sim" in proc.stderr
 
 
 def _runtime_output(run: subprocess.Popen, out) -> str:
@@ -58,7 +61,7 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path, sim
 
     endpoint = loopback_endpoint(free_port())
     out = tmp_path / "run"
-    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "40",
+    run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--stand-only", "--scene", "flat", "--duration", "40",
                             "--out", str(out), "--no-status", "--teleop-endpoint", endpoint, "--prefix", "tele"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     teleop = [sys.executable, "-m", "runtime.teleop_cli", "--endpoint", endpoint, "--prefix", "tele", "--timeout", "60"]
@@ -101,7 +104,7 @@ def test_sd_notify_sequence_from_guidewalk_run(tmp_path, sim_rig):
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
     sock.settimeout(60)
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--stand-only", "--scene", "flat", "--duration", "4",
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--stand-only", "--scene", "flat", "--duration", "4",
                              "--out", str(tmp_path / "run"), "--no-status"],
                             env={**__import__("os").environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -123,7 +126,7 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
     """Emulated MID-360 (Livox UDP) -> odometry -> elevation map -> the height scan the policy would see,
     with the LiDAR chain in its own process (the default, over zenoh) or inside the runtime."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "course", "--odometry", "lidar",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--scene", "course", "--odometry", "lidar",
                            "--perception", perception, "--duration", "8", "--out", str(out), "--no-status"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -169,7 +172,7 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path,
     contract = DEFAULT_CONTRACT.with_gains(ROBOT.hold_kp, ROBOT.hold_kd)
     policy = export_policy(net, tmp_path / "zero.pt", contract, provenance={"what": "zero-action test fixture"})
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args(tmp_path), "--scene", "flat", "--policy", str(policy),
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--scene", "flat", "--policy", str(policy),
                            "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -8,7 +8,8 @@ import pytest
 
 from drivers.joint_bus import BusHealth, JointCommand, JointState
 from drivers.robot import ROBOT
-from runtime.config import RuntimeConfig, SafetyConfig, WatchdogConfig, load_config
+from runtime.config import (DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, SafetyConfig, WatchdogConfig, load_config,
+                            with_desktop_rig)
 from runtime.control import ControlLoop
 from runtime.safety import SafetyLayer, check_watchdogs
 from runtime.state_machine import Mode, StateMachine
@@ -80,6 +81,19 @@ def test_config_validation_names_the_key(tmp_path):
     p.write_text("[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):
         load_config(p)
+
+
+def test_desktop_rig_loosens_timing_and_keeps_the_rest(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text('{"rate_hz": 40, "watchdogs": {"odometry": {"max_age_ms": 250, "action": "stop_walking"}}}')
+    base = load_config(p)
+    rig = with_desktop_rig(base)
+    assert rig.watchdogs.joint_state.max_age_ms == rig.watchdogs.imu.max_age_ms == 150.0
+    assert rig.watchdogs.joint_state.action == "damp" and base.watchdogs.joint_state.max_age_ms == 50.0
+    assert (rig.safety.overrun_ms, rig.safety.overruns_to_damp) == (20.0, 10)
+    assert rig.rate_hz == 40 and rig.watchdogs.odometry.max_age_ms == 250 and rig.safety.max_tilt_rad == base.safety.max_tilt_rad
+    # the safety chain's order: a stale joint state is noticed before the emulated motors give up
+    assert rig.watchdogs.joint_state.max_age_ms < DESKTOP_RIG_MOTOR_TIMEOUT_MS
 
 
 class _SlowBus:
