@@ -52,7 +52,10 @@ class NavConfig:
     scan_noise_m: float = 0.02  # per-point height noise of the student's scan
     scan_bias_m: float = 0.03  # per-episode height offset (elevation-map drift)
     collision_margin_m: float = 0.15  # base centre closer than this to an obstacle footprint = collision
-    dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1))
+    # The guidance stops the teacher 0.4 m from the goal, inside the paper's 0.5 m reach radius (its goal
+    # reward; the runtime's goal_tolerance_m), not at the sandbox's 0.2 m: a student that passed 0.3 m
+    # from the goal was labelled to walk on, circled the goal and never learnt to stop there.
+    dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4))
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
