@@ -109,3 +109,16 @@ def test_trained_gains_travel_with_the_policy_within_the_robot_range(tmp_path):
     with pytest.raises(ContractError) as e:
         load_policy(export_policy(StudentNet(too_stiff), tmp_path / "bad.pt", too_stiff))
     assert any("kp outside the robot's [policy, hold] gain range at leg_l1_joint" in p for p in e.value.problems)
+
+
+def test_the_shipped_student_passes_the_contract_check():
+    """The runtime's default policy loads through the contract check and is what its provenance says."""
+    from runtime.cli import DEFAULT_POLICY
+
+    pol = load_policy(DEFAULT_POLICY)
+    c = pol.contract
+    assert c.version == DEFAULT_CONTRACT.version and c.proprio == DEFAULT_CONTRACT.proprio
+    beside = json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
+    assert pol.provenance["stage1_rounds"] == beside["stage1_rounds"] and "simulation only" in beside["status"]
+    a = pol(torch.zeros(4, c.proprio_size), torch.zeros(4, *c.height_scan_shape), torch.zeros(4, *c.depth_shape))
+    assert a.shape == (4, 26) and torch.isfinite(a).all() and a.abs().max() > 0  # trained weights, not zeros
