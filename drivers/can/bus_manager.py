@@ -97,7 +97,10 @@ class CanBusConfig:
     reply_window: float = 0.95  # fraction of the period spent waiting for the cycle's replies
     max_wire_load: float = 0.9  # refuse a rate whose frames would fill more of the wire than this
     max_missed: int = 3  # consecutive missing replies before a motor counts as not answering
-    bringup_attempts: int = 5  # cycles each of rest and enable may take before the motor fails
+    bringup_attempts: int = 5  # cycles each of rest and enable may take before the motor fails ...
+    # ... and, for missing replies, at least this long: a loaded host stalls a cycle thread for 20 ms
+    # (5 cycles at 250 Hz) now and then, which must not fail a motor that is merely not heard yet
+    bringup_timeout_s: float = 0.3
     startup_timeout_s: float = 1.0  # start() waits this long for every motor to come up
     command_stale_s: float | None = 0.25  # no send() for this long: damp, and say so in health()
     stats_window: int = 4096  # latency samples kept for p50/p99 (about 0.6 s of replies at 500 Hz)
@@ -117,6 +120,7 @@ class _Link:
     spec: CanMotor
     phase: Phase = Phase.REST
     attempts: int = 0
+    unanswered_since_ns: int | None = None  # the first missed reply of this bring-up phase
     missed: int = 0
     answered: bool = False
     waiting: bool = False  # this cycle's frame is not answered yet
@@ -248,13 +252,14 @@ class _Channel:
                 self.counters["sent"] += 1
         self._collect(bus, deadline)
         with self.lock:
-            self.cycle_us.add((time.perf_counter_ns() - t0) / 1e3)
+            now_ns = time.perf_counter_ns()
+            self.cycle_us.add((now_ns - t0) / 1e3)
             for link in self.links.values():
                 if link.waiting:
                     link.waiting = False
                     link.missed += 1
                     self.counters["lost"] += 1
-                    self._bringup_missed(link)
+                    self._bringup_missed(link, now_ns)
             self.silent_cycle = all(lk.missed > 0 for lk in self.links.values())
             self.state_ns = (self.state_ns[0], time.monotonic_ns())
         if all(lk.phase in (Phase.ACTIVE, Phase.FAILED) for lk in self.links.values()):
@@ -387,24 +392,27 @@ class _Channel:
             if link.error and not error_clearable(link.error):
                 self._fail(link, f"rest left {describe_error(link.error)}")
             else:
-                link.phase, link.attempts = Phase.ENABLE, 0
+                link.phase, link.attempts, link.unanswered_since_ns = Phase.ENABLE, 0, None
         elif link.phase is Phase.ENABLE:
             if link.error == 0:
-                link.phase, link.attempts = Phase.ACTIVE, 0
+                link.phase, link.attempts, link.unanswered_since_ns = Phase.ACTIVE, 0, None
             else:
                 link.attempts += 1
                 if link.attempts >= self.bus_cfg.bringup_attempts:
                     self._fail(link, f"enable refused: {describe_error(link.error)}")
 
-    def _bringup_missed(self, link: _Link) -> None:
+    def _bringup_missed(self, link: _Link, now_ns: int) -> None:
         if link.phase in (Phase.REST, Phase.ENABLE):
             link.attempts += 1
-            if link.attempts >= self.bus_cfg.bringup_attempts:
+            if link.unanswered_since_ns is None:
+                link.unanswered_since_ns = now_ns
+            waited_s = (now_ns - link.unanswered_since_ns) / 1e9
+            if link.attempts >= self.bus_cfg.bringup_attempts and waited_s >= self.bus_cfg.bringup_timeout_s:
                 self._fail(link, f"no reply to {link.phase.value}")
 
     @staticmethod
     def _fail(link: _Link, reason: str) -> None:
-        link.phase, link.fail_reason, link.attempts = Phase.FAILED, reason, 0
+        link.phase, link.fail_reason, link.attempts, link.unanswered_since_ns = Phase.FAILED, reason, 0, None
 
     def _take_recovery(self) -> None:
         with self.lock:
@@ -412,7 +420,7 @@ class _Channel:
             for mid in ids:
                 link = self.links[mid]
                 if link.phase is Phase.FAILED or link.error:
-                    link.phase, link.attempts, link.fail_reason = Phase.REST, 0, ""
+                    link.phase, link.attempts, link.fail_reason, link.unanswered_since_ns = Phase.REST, 0, "", None
 
 
 class CanJointBus:
