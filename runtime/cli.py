@@ -48,7 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="emulated motors damp after this long without a command (--sim; emulator default 100)")
     p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
                    help="--sim timing: the robot's watchdogs (default), or the slack a shared desktop needs "
-                        "(stale inputs after 150 ms, overruns of 20 ms ten in a row, emulated motors time out after 300 ms)")
+                        "(stale inputs after 300 ms, overruns of 20 ms ten in a row, emulated motors time out after 600 ms)")
     p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")

@@ -81,14 +81,14 @@ class RuntimeConfig:
 
 # ``guidewalk-run --sim --rig desktop``: timing slack for hardware-in-the-loop on a shared desktop, where
 # the emulator, the perception process and the runtime compete for a few cores and a thread stalls for
-# 50-100 ms now and then; the robot's defaults (stale joints after 50 ms, motors that damp after 100 ms
+# 50-200 ms now and then (clean-clone CI runs saw 160-195 ms); the robot's defaults (stale joints after 50 ms, motors that damp after 100 ms
 # without a command) then fire although nothing is wrong. The slack keeps the order of the robot's safety
-# chain (the runtime notices a stale input before the motors give up on it), with three times the room.
+# chain (the runtime notices a stale input before the motors give up on it), with six times the room.
 DESKTOP_RIG: dict[str, Any] = {
-    "watchdogs": {k: {"max_age_ms": 150.0, "action": "damp"} for k in ("joint_state", "imu")},
+    "watchdogs": {k: {"max_age_ms": 300.0, "action": "damp"} for k in ("joint_state", "imu")},
     "safety": {"overrun_ms": 20.0, "overruns_to_damp": 10},  # a tick late by a whole period, ten in a row
 }
-DESKTOP_RIG_MOTOR_TIMEOUT_MS = 300.0  # the emulated motors' command timeout (robot: 100 ms)
+DESKTOP_RIG_MOTOR_TIMEOUT_MS = 600.0  # the emulated motors' command timeout (robot: 100 ms)
 
 
 def _build(default: Any, data: dict[str, Any], where: str) -> Any:

@@ -146,7 +146,7 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
         # the bound for flat ground (the course's start), while the robot stands. The terrain prior
         # anchors the unseen cells (~80 % of the scan) at the nominal standing height under the base, so a
         # robot that damped and sagged 9 cm reads ~12 cm off: on a loaded box a stale input (joint state
-        # late by over the rig's 150 ms) can damp it, and then only the odometry is held to a bound
+        # late by over the rig's 300 ms) can damp it, and then only the odometry is held to a bound
         stood = s["faults"] == []  # (final_state is DAMP after any run: the shutdown damps)
         if stood:
             assert ext["height_scan_rmse_m"] < 0.03, ext

@@ -55,7 +55,7 @@ def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
     point_port, imu_port = _free_udp_ports(2)
     emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--endpoint", ep, "--can-port", "0",
                             "--xsens-pty", "--lidar-ports", str(point_port), str(imu_port), "--lidar-rate", "5000",
-                            "--motor-timeout-ms", "500", "--harness", "--quiet", "--exit-with-parent"])
+                            "--motor-timeout-ms", str(sim_rig.motor_timeout_ms), "--harness", "--quiet", "--exit-with-parent"])
     session = open_session(connect=[ep])
     try:
         status = None
@@ -68,8 +68,7 @@ def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
         # the emulator, the perception service, the runtime and pytest share 2 cores here: the rig's slack
         # (conftest.SimRig) for stale inputs, overruns and motor timeouts. No depth frames are served: only
         # WALK needs them, and rendering would take a core
-        # (this path runs four processes at once: twice the rig's stale-input slack, 300 ms; the motors' 500 ms)
-        cfg = {**sim_rig.config, "watchdogs": {k: {"max_age_ms": 300.0, "action": "damp"} for k in ("joint_state", "imu")}, "io": {"can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
+        cfg = {**sim_rig.config, "io": {"can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
                                         "options": {"host": "127.0.0.1", "port": status["can_port"], "tcp_tune": True}}],
                       "ethercat": "zenoh", "imu": "xsens", "imu_device": status["xsens_device"],
                       "lidar_host": "127.0.0.1", "lidar_point_port": point_port, "lidar_imu_port": imu_port,
@@ -82,7 +81,7 @@ def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
         assert proc.returncode == 0, proc.stderr[-3000:]
         s = json.loads((out / "summary.json").read_text())
         events = json.loads((out / "events.json").read_text())
-        assert s["fell"] is False and s["faults"] == [] and s["ticks"] > 250
+        assert s["fell"] is False and s["faults"] == [] and s["ticks"] > 150  # 6 s at 50 Hz; a loaded CI box ran 35 Hz
         stand = [e for e in events if e["kind"] == "request" and e["op"] == "stand"]
         assert stand and stand[0]["accepted"]
         pre = next(e for e in events if e["kind"] == "preflight")

@@ -88,7 +88,7 @@ def test_desktop_rig_loosens_timing_and_keeps_the_rest(tmp_path):
     p.write_text('{"rate_hz": 40, "watchdogs": {"odometry": {"max_age_ms": 250, "action": "stop_walking"}}}')
     base = load_config(p)
     rig = with_desktop_rig(base)
-    assert rig.watchdogs.joint_state.max_age_ms == rig.watchdogs.imu.max_age_ms == 150.0
+    assert rig.watchdogs.joint_state.max_age_ms == rig.watchdogs.imu.max_age_ms == 300.0
     assert rig.watchdogs.joint_state.action == "damp" and base.watchdogs.joint_state.max_age_ms == 50.0
     assert (rig.safety.overrun_ms, rig.safety.overruns_to_damp) == (20.0, 10)
     assert rig.rate_hz == 40 and rig.watchdogs.odometry.max_age_ms == 250 and rig.safety.max_tilt_rad == base.safety.max_tilt_rad
