@@ -32,10 +32,7 @@ class SimRig:
     hardware-in-the-loop on this machine's two shared cores, where the emulator, the perception process,
     the runtime and pytest all compete."""
 
-    input_max_age_ms: float = DESKTOP_RIG["watchdogs"]["joint_state"]["max_age_ms"]
     motor_timeout_ms: float = DESKTOP_RIG_MOTOR_TIMEOUT_MS
-    overrun_ms: float = DESKTOP_RIG["safety"]["overrun_ms"]
-    overruns_to_damp: int = DESKTOP_RIG["safety"]["overruns_to_damp"]
 
     @property
     def config(self) -> dict:
