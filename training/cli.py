@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--level", type=int, default=1,
                    help="terrain difficulty: a level of the training curriculum (0 = easiest)")
     v.add_argument("--name", default="ours", help="row name in the table")
+    v.add_argument("--physics", choices=("rollout", "emulator"), default="rollout",
+                   help="training's physics, or the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow)")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     args = p.parse_args(argv)
     if args.cmd == "teacher":
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"no such file: {subject}")
         try:
             result = evaluate(subject, args.envs, args.seed, args.level, args.out or subject.parent / "eval",
-                              args.name, teacher=args.teacher is not None)
+                              args.name, teacher=args.teacher is not None, physics=args.physics)
         except (ContractError, ValueError) as e:
             p.error(str(e))
         print(table([result]))

@@ -30,7 +30,7 @@ from drivers.robot import ROBOT
 from policy.contract import DEFAULT_CONTRACT
 from perception.height_scan import HeightScanGrid
 from sim_hw.mjcf import build_mjcf, home_qpos
-from training.physics_backend import RolloutBackend
+from training.physics_backend import EmulatorDriveBackend, RolloutBackend
 from training.reference_gait import ReferenceGait
 from training.rewards import REWARD_TERMS, RewardConfig
 from training.terrain import TerrainConfig, TerrainGrid
@@ -96,6 +96,9 @@ class EnvConfig:
     # (training.md 9: from-scratch PPO on a CPU budget stands still). The reference is in the
     # teacher's action only; ``full_actions`` turns it into the contract's default-relative action.
     residual_reference: bool = False
+    # "rollout": MuJoCo position actuators at dt (training). "emulator": the HIL emulator's explicit
+    # 1 kHz PD with its torque-speed roll-off (``EmulatorDriveBackend``), for sim-to-sim evaluation.
+    physics: str = "rollout"
 
     @property
     def policy_dt(self) -> float:
@@ -227,7 +230,12 @@ class KuavoLocoEnv(VecEnv):
             variants.append(m)
             self.variant_params[k] = (dm, mu, *com, kp_s, kd_s, st)
         self.total_mass_nominal = float(base.body_subtreemass[0])
-        self.backend = RolloutBackend(variants, self.num_envs, cfg.decimation, cfg.nthread)
+        if cfg.physics == "rollout":
+            self.backend = RolloutBackend(variants, self.num_envs, cfg.decimation, cfg.nthread)
+        elif cfg.physics == "emulator":
+            self.backend = EmulatorDriveBackend(variants, self.num_envs, cfg.decimation)
+        else:
+            raise ValueError(f"physics must be 'rollout' or 'emulator', not {cfg.physics!r}")
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength

@@ -41,6 +41,11 @@ JOINT_ACC_STEPS = 400
 # Difficulty levels are those of the training curriculum (the teacher's TerrainConfig): level l of a
 # scene has the terrain parameters of curriculum level l, difficulty l / (EVAL_LEVELS - 1).
 EVAL_LEVELS = TerrainConfig().levels
+# Obstacle fields: EVAL_OBSTACLE_LAYOUTS layouts per level, seeded from a range training never draws
+# from (training's obstacle seeds are small: obstacle_seed 0 + level * rows + row), the robots dealt
+# round-robin over them.
+EVAL_OBSTACLE_SEED = 1_000_000
+EVAL_OBSTACLE_LAYOUTS = 4
 
 
 def difficulty(level: int) -> float:
@@ -84,18 +89,21 @@ class Subject:
 
 
 def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, spawn_yaw: float = 0.5,
-               same_start: bool = False) -> KuavoNavEnv:
+               same_start: bool = False, physics: str = "rollout") -> KuavoNavEnv:
     difficulty(level)
+    rows = EVAL_OBSTACLE_LAYOUTS if scene == "obstacles" and not same_start else 1
     cfg = NavConfig(spawn_yaw=spawn_yaw)
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
-                      terrain=TerrainConfig(types=(scene,), levels=EVAL_LEVELS), residual_reference=residual,
-                      dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
+                      terrain=TerrainConfig(types=(scene,) * rows, levels=EVAL_LEVELS,
+                                            obstacle_seed=EVAL_OBSTACLE_SEED + seed),
+                      residual_reference=residual,
+                      physics=physics, dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
     env = KuavoNavEnv(cfg)
     if subject.teacher is not None:
         env.teacher = load_teacher(subject.teacher, env)
     env.level[:] = level
-    env.tile_type[:] = 0
+    env.tile_type[:] = np.arange(envs) % rows
     if same_start:  # one start and one goal for everyone (the trajectory figure); headings stay random
         env.rng = np.random.default_rng(seed)
     ids = np.arange(envs)
@@ -153,16 +161,19 @@ def rollout(act: Actor, env: KuavoNavEnv, steps: int | None = None) -> tuple[lis
 
 
 def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, out: Path | None = None,
-             name: str = "ours", teacher: bool = False) -> dict:
-    """Score an exported student (or, with ``teacher``, the composite teacher of that checkpoint)."""
+             name: str = "ours", teacher: bool = False, physics: str = "rollout") -> dict:
+    """Score an exported student (or, with ``teacher``, the composite teacher of that checkpoint).
+
+    ``physics="emulator"`` steps the scenes with the HIL emulator's drive physics (explicit 1 kHz PD):
+    the sim-to-sim check before a ``guidewalk-run --sim`` run."""
     torch.set_num_threads(1)
     subject = Subject.composite_teacher(policy_path) if teacher else Subject.student(policy_path)
     result: dict = {"policy": str(policy_path), "name": name, "envs": envs, "seed": seed, "level": level,
-                    "difficulty": difficulty(level),
+                    "difficulty": difficulty(level), "physics": physics,
                     "subject": "composite teacher" if teacher else "student", "provenance": subject.provenance}
     accs = []
     for scene in tqdm(SCENES, desc=f"eval[{name}]", unit="scene"):
-        env = _scene_env(scene, envs, seed, level, subject)
+        env = _scene_env(scene, envs, seed, level, subject, physics=physics)
         records, qdd = rollout(subject.act, env)
         result.setdefault("outcomes", {})[scene] = outcomes(records)
         if scene == "obstacles":
@@ -170,30 +181,31 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
             result["smoothness"] = float(np.mean([trajectory_smoothness(r.xy) for r in records]))
         else:
             result[scene] = terrain_success_rate(records)
-            env_acc = _scene_env(scene, envs, seed + 1, level, subject)
+            env_acc = _scene_env(scene, envs, seed + 1, level, subject, physics=physics)
             _, qdd = rollout(subject.act, env_acc, steps=JOINT_ACC_STEPS)
             accs.append(mean_joint_acceleration(qdd))
             env_acc.close()
         env.close()
     result["joint_acc"] = float(np.mean(accs))
-    result["trajectories"] = trajectory_figure(subject, seed, level, out) if out else None
+    result["trajectories"] = trajectory_figure(subject, seed, level, out, physics=physics) if out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
         scope = (f"Level {level} of {EVAL_LEVELS} (difficulty {difficulty(level):.2f}), {envs} robots per scene, "
-                 f"seed {seed}.\n\n")
+                 f"seed {seed}, {physics} physics.\n\n")
         (out / "eval.md").write_text(scope + table([result]) + "\n" + outcome_table(result))
     return result
 
 
-def trajectory_figure(subject: Subject, seed: int, level: int, out: Path, robots: int = 32) -> str:
+def trajectory_figure(subject: Subject, seed: int, level: int, out: Path, robots: int = 32,
+                      physics: str = "rollout") -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    env = _scene_env("obstacles", robots, seed, level, subject, same_start=True)
+    env = _scene_env("obstacles", robots, seed, level, subject, same_start=True, physics=physics)
     goal, start = env.goal[0].copy(), env.spawn_xy[0].copy()  # before the rollout's resets redraw them
     records, _ = rollout(subject.act, env)
     fig, ax = plt.subplots(figsize=(7, 5))

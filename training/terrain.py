@@ -24,6 +24,9 @@ class TerrainConfig:
     tile_length: float = 8.0
     tile_width: float = 4.0
     grid_resolution: float = 0.02  # height lookup grid for training (exact scene heights, sampled)
+    # Obstacle tile (level l, row t) is laid out with seed obstacle_seed + l * len(types) + t: every
+    # obstacle row of a grid is a different layout, and evaluation draws from a seed range of its own.
+    obstacle_seed: int = 0
 
     def validate(self) -> None:
         unknown = set(self.types) - set(NAV_TERRAIN_TYPES)
@@ -31,10 +34,12 @@ class TerrainConfig:
             raise ValueError(f"unknown terrain types {sorted(unknown)}; choose from {NAV_TERRAIN_TYPES}")
         if not (1 <= self.levels <= 20) or self.tile_length < 6.0 or self.tile_width < 2.0:
             raise ValueError("levels in [1, 20], tile_length >= 6 m, tile_width >= 2 m")
+        if isinstance(self.obstacle_seed, bool) or not isinstance(self.obstacle_seed, int) or self.obstacle_seed < 0:
+            raise ValueError(f"obstacle_seed must be an integer >= 0, got {self.obstacle_seed!r}")
 
 
-def level_params(kind: str, level: int, levels: int, tile_width: float) -> dict:
-    """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest)."""
+def level_params(kind: str, level: int, levels: int, tile_width: float, seed: int = 0) -> dict:
+    """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest); ``seed`` lays out clutter."""
     d = level / max(1, levels - 1)
     width = tile_width - 0.4
     if kind in ("stairs_up", "stairs_down"):
@@ -44,7 +49,7 @@ def level_params(kind: str, level: int, levels: int, tile_width: float) -> dict:
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level
         half = tile_width / 2 - 0.3
         n = 1 + round(2 * d)
-        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.6, seed=level)
+        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.6, seed=seed)
     if kind == "beam":
         return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
     return {}
@@ -72,7 +77,8 @@ class TerrainGrid:
         origins = np.zeros((cfg.levels, len(cfg.types), 2))
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):
-                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width))
+                seed = cfg.obstacle_seed + lvl * len(cfg.types) + t
+                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed))
                 ox, oy = lvl * cfg.tile_length, t * cfg.tile_width
                 b, c = _moved(sc, ox, oy, f"L{lvl}T{t}_")
                 boxes += b

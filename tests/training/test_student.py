@@ -253,3 +253,46 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
     assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
     assert out.with_suffix(".md").read_text().startswith("| terrain |")
+
+
+def test_obstacle_rows_are_layouts_of_their_own_and_evaluation_draws_unseen_ones():
+    from training.evaluate import EVAL_OBSTACLE_LAYOUTS, EVAL_OBSTACLE_SEED
+    from training.student import PRESETS
+    from training.terrain import TERRAIN_TYPES, TerrainConfig, TerrainGrid
+
+    def layouts(cfg: TerrainConfig, level: int) -> list[np.ndarray]:
+        grid, out = TerrainGrid.build(cfg), []
+        for row, kind in enumerate(cfg.types):
+            if kind == "obstacles":
+                c = grid.scene.obstacle_circles()
+                near = np.hypot(*(c[:, :2] - grid.origins[level, row]).T) < 6.0
+                out.append(np.round(c[near] - (*grid.origins[level, row], 0.0), 3))
+        return out
+
+    rows = PRESETS["cpu"]["obstacle_rows"]
+    train = TerrainConfig(types=("obstacles",) * rows + TERRAIN_TYPES, levels=PRESETS["cpu"]["levels"])
+    held_out = TerrainConfig(types=("obstacles",) * EVAL_OBSTACLE_LAYOUTS, levels=train.levels,
+                             obstacle_seed=EVAL_OBSTACLE_SEED)
+    for level in range(train.levels):
+        seen, unseen = layouts(train, level), layouts(held_out, level)
+        assert len(seen) == rows > 1 and len(unseen) == EVAL_OBSTACLE_LAYOUTS
+        every = seen + unseen
+        for i in range(len(every)):
+            for j in range(i):
+                assert every[i].shape != every[j].shape or not np.allclose(every[i], every[j])
+    with pytest.raises(ValueError, match="obstacle_seed"):
+        TerrainConfig(obstacle_seed=-1).validate()
+
+
+def test_eval_runs_the_emulators_drive_physics_on_request(teacher_ckpt):
+    from training.evaluate import Subject, _scene_env, rollout
+    from training.physics_backend import EmulatorDriveBackend
+
+    subject = Subject.composite_teacher(teacher_ckpt)
+    env = _scene_env("flat", 2, 0, 0, subject, physics="emulator")
+    assert isinstance(env.backend, EmulatorDriveBackend)
+    _, qdd = rollout(subject.act, env, steps=25)
+    assert np.isfinite(qdd).all() and (env.base_pos[:, 2] > 0.6).all()
+    env.close()
+    with pytest.raises(ValueError, match="physics must be"):
+        _scene_env("flat", 1, 0, 0, subject, physics="isaac")
