@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import re
 import socket
+import time
 from dataclasses import dataclass
 
 import zenoh
@@ -111,14 +112,36 @@ def realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      congestion_control=zenoh.CongestionControl.DROP)
 
 
+def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float) -> bool:
+    """True once this session knows a queryable on ``key`` (nothing is sent), False after ``timeout_s``.
+
+    A fresh session's first query can leave before the peer's queryable declaration has arrived and
+    then has no route: it times out although the server is up (seen on a loaded CI box)."""
+    querier = session.declare_querier(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not querier.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
+        return True
+    finally:
+        querier.undeclare()
+
+
 def request_raw(session: zenoh.Session, key: str, payload: bytes, reply_type, timeout_s: float = 5.0) -> dict:
-    """Send one already-encoded request to a queryable (once) and decode the first good reply's JSON body.
+    """Send one already-encoded request to a queryable (once, after the route to it is known) and decode
+    the first good reply's JSON body.
 
     Raises TimeoutError when nobody answers within ``timeout_s``, ``WireError`` on a malformed reply.
     """
     from drivers import wire
 
-    for reply in session.get(key, payload=payload, timeout=timeout_s):
+    t0 = time.monotonic()
+    if not wait_for_queryable(session, key, timeout_s):
+        raise TimeoutError(f"no queryable on {key} within {timeout_s:g} s")
+    remaining = max(timeout_s - (time.monotonic() - t0), 0.05)
+    for reply in session.get(key, payload=payload, timeout=remaining):
         if reply.ok is None:
             continue
         _, msg = wire.decode(reply.ok.payload.to_bytes(), reply_type)

@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import wire
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
+from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, wait_for_queryable
 from runtime.teleop import TeleopBounds, TeleopRejected, TeleopRequest, TeleopServer, parse_request
 from runtime.teleop_cli import format_status, query
 
@@ -60,17 +60,6 @@ class Rig:
 
     def ask_raw(self, payload: bytes) -> dict[str, Any]:
         return query(self.client, self.keys.teleop, payload, timeout_s=5.0)
-
-    def wait_for_route(self, timeout_s: float = 30.0) -> None:
-        """Ask status until the server answers: a fresh session's first query can find no route yet
-        (one clean-clone CI run on a loaded box got no reply within 5 s)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                assert self.ask({"op": "status", "client": "warm", "seq": 0})["accepted"]
-                return
-            except TimeoutError:
-                assert time.monotonic() < deadline, "the teleop server never answered"
 
 
 @pytest.fixture
@@ -199,7 +188,7 @@ def test_rate_limit_rejects_a_burst_but_estop_goes_through(rig: Rig) -> None:
 
 def test_estop_jumps_the_queue(rig: Rig) -> None:
     rig.goal_delay_s = 0.3
-    rig.wait_for_route()
+    assert wait_for_queryable(rig.client, rig.keys.teleop, 30.0)  # the raw gets below do not wait for it
     def send(body: dict[str, Any]) -> Any:
         return rig.client.get(rig.keys.teleop, timeout=5.0,
                               payload=wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, body), 1))
@@ -315,3 +304,23 @@ def test_cli_status_follow_prints_lines_until_ctrl_c(rig: Rig) -> None:
     finally:
         proc.kill()
     assert lines == [STATUS_LINE] * 3, (lines, proc.stderr.read())
+
+
+def test_a_request_waits_for_the_route_and_fails_fast_without_a_server() -> None:
+    endpoint = loopback_endpoint(free_port())
+    server, client = open_session(listen=[endpoint]), open_session(connect=[endpoint])
+    try:
+        key = f"route{free_port()}/teleop"
+        t0 = time.monotonic()
+        assert not wait_for_queryable(client, key, 0.3)
+        with pytest.raises(TimeoutError, match="no queryable"):
+            query(client, key, b"", timeout_s=0.3)
+        assert time.monotonic() - t0 < 2.0
+        queryable = server.declare_queryable(key, lambda q: q.reply(key, wire.encode(
+            wire.JsonMsg(wire.MsgType.TELEOP_REP, {"accepted": True, "reason": "ok"}), 1)))
+        assert wait_for_queryable(client, key, 10.0)
+        assert query(client, key, b"", timeout_s=5.0) == {"accepted": True, "reason": "ok"}
+        queryable.undeclare()
+    finally:
+        client.close()
+        server.close()
