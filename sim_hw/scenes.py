@@ -546,13 +546,17 @@ _OBSTACLES_START, _OBSTACLES_GOAL, _OBSTACLES_CLEARANCE = (0.0, 0.0), (8.0, 0.0)
 
 def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
                region: tuple[float, float, float, float] = (1.0, 7.0, -2.5, 2.5),
-               min_gap: float = 0.6, seed: int = 0) -> dict:
-    """Seeded clutter: upright boxes (random yaw, 0.2-0.6 m sides, 0.5-1.2 m tall) and cylinders
-    (r 0.1-0.3 m, 0.5-1.2 m tall) in region, footprints >= min_gap apart and >= 1 m from start and goal.
+               min_gap: float = 0.6, seed: int = 0, n_walls: int = 0) -> dict:
+    """Seeded clutter: upright boxes (random yaw, 0.2-0.6 m sides, 0.5-1.2 m tall), cylinders
+    (r 0.1-0.3 m, 0.5-1.2 m tall) and walls (0.8-1.4 m long, 0.2-0.4 m thick, 0.8-1.2 m tall, random
+    yaw; the detours a post does not teach) in region, footprints >= min_gap apart and >= 1 m from
+    start and goal. Walls are placed first, then boxes, then cylinders; with no walls a seed gives the
+    layout it always gave.
 
     Placement is rejection sampling on bounding circles, so the gaps hold conservatively."""
     _count("n_boxes", n_boxes, 0)
     _count("n_cylinders", n_cylinders, 0)
+    _count("n_walls", n_walls, 0)
     _count("seed", seed, 0)
     if not isinstance(region, (tuple, list)) or len(region) != 4:
         raise ValueError(f"region must be (xmin, xmax, ymin, ymax), got {region!r}")
@@ -566,14 +570,20 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
     rng = np.random.default_rng(seed)
     placed: list[tuple[float, float, float]] = []  # bounding circles
     boxes, cylinders = [], []
-    for n in range(n_boxes + n_cylinders):
+    walls = [(float(rng.uniform(0.4, 0.7)), float(rng.uniform(0.1, 0.2)), float(rng.uniform(-math.pi, math.pi)),
+              float(rng.uniform(0.8, 1.2))) for _ in range(n_walls)]  # half-length, half-thickness, yaw, height
+    for n in range(-n_walls, n_boxes + n_cylinders):
         is_box = n < n_boxes
-        tall = float(rng.uniform(0.5, 1.2))
-        if is_box:
+        if n < 0:
+            hx, hy, yaw, tall = walls[n + n_walls]
+            bound = math.hypot(hx, hy)
+        elif is_box:
+            tall = float(rng.uniform(0.5, 1.2))
             hx, hy = (float(v) for v in rng.uniform(0.1, 0.3, size=2))
             yaw = float(rng.uniform(-math.pi, math.pi))
             bound = math.hypot(hx, hy)
         else:
+            tall = float(rng.uniform(0.5, 1.2))
             bound = float(rng.uniform(0.1, 0.3))
         for _ in range(2000):
             cx, cy = float(rng.uniform(xmin + bound, xmax - bound)), float(rng.uniform(ymin + bound, ymax - bound))
@@ -582,10 +592,12 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
                     and all(math.hypot(cx - px, cy - py) - bound - pr >= min_gap for px, py, pr in placed)):
                 break
         else:
-            raise ValueError(f"could not place {n_boxes} boxes and {n_cylinders} cylinders in region {region} "
+            raise ValueError(f"could not place {n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders in region {region} "
                              f"with min_gap={min_gap}: use fewer obstacles, a larger region or a smaller gap")
         placed.append((cx, cy, bound))
-        if is_box:
+        if n < 0:
+            boxes.append(Box(f"obs_wall_{n + n_walls}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
+        elif is_box:
             boxes.append(Box(f"obs_box_{n}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
         else:
             cylinders.append(Cylinder(f"obs_cyl_{n - n_boxes}", (cx, cy), bound, tall))

@@ -46,10 +46,11 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
         return dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
     if kind in ("slope_up", "slope_down"):
         return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
-    if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level
+    if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level; a wall from halfway
         half = tile_width / 2 - 0.3
         n = 1 + round(2 * d)
-        return dict(n_boxes=n, n_cylinders=n + 1, region=(1.0, 5.5, -half, half), min_gap=0.6, seed=seed)
+        return dict(n_boxes=n, n_cylinders=n + 1, n_walls=int(d >= 0.5), region=(1.0, 5.5, -half, half),
+                    min_gap=0.6, seed=seed)
     if kind == "beam":
         return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
     return {}

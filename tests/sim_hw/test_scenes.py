@@ -180,6 +180,23 @@ def test_obstacle_layout_is_seeded_and_respects_gaps():
             assert others.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= 0.5 - 1e-9
 
 
+
+def test_walls_join_the_clutter_with_the_same_gaps():
+    plain = build_scene("obstacles", seed=2)
+    for seed in range(4):
+        s = build_scene("obstacles", seed=seed, n_walls=2, n_boxes=3, n_cylinders=3, min_gap=0.5)
+        walls = [b for b in s.boxes if b.name.startswith("obs_wall_")]
+        assert len(walls) == 2 and len(s.obstacles()) == 8
+        for w in walls:
+            assert 0.8 <= 2 * w.half_size[0] <= 1.4 and 0.2 <= 2 * w.half_size[1] <= 0.4 and w.kind == "obstacle"
+            others = [p for p in s.obstacles() if p is not w]
+            gap = custom([p for p in others if isinstance(p, Box)], [p for p in others if isinstance(p, Cylinder)])
+            pts = footprint_points(w)
+            assert gap.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= 0.5 - 1e-9
+        assert s.distance_to_obstacles(*s.start[:2]) >= 1.0 and s.distance_to_obstacles(*s.goal[:2]) >= 1.0
+    assert build_scene("obstacles", seed=2, n_walls=0) == plain
+    assert not any(b.name.startswith("obs_wall_") for b in plain.boxes)
+
 def test_walkable_ground_drops_the_obstacles_and_keeps_the_terrain():
     ramp = Box("ramp", (0.0, 0.0, 0.0), (1.0, 1.0, 0.1), (0.0, 0.2, 0.0))
     post, column = Box("post", (2.0, 0.0, 0.5), (0.2, 0.2, 0.5), kind="obstacle"), Cylinder("c", (-2.0, 0.0), 0.3, 1.0)
