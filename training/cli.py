@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", type=Path, default=None, help="JSON path (default next to the checkpoint)")
     e.add_argument("--vx-max", type=float, default=None, help="commands up to this (default the full 1 m/s)")
     e.add_argument("--wz-max", type=float, default=None, help="turn commands up to this (default 1 rad/s)")
+    e.add_argument("--robot", choices=("randomised", "nominal"), default="randomised",
+                   help="training's domain-randomised variants, or the robot description as it is")
     s = sub.add_parser("student", help="Stage 1 (DAgger) + Stage 2 (PPO + BC) from a teacher checkpoint, then export")
     s.add_argument("--teacher", type=Path, required=True, help="locomotion-teacher checkpoint (latest.pt)")
     s.add_argument("--preset", choices=sorted(STUDENT_PRESETS), default="cpu")
@@ -66,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.checkpoint.is_file():
             p.error(f"no checkpoint at {args.checkpoint}")
         try:
-            run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out, args.vx_max, args.wz_max)
+            run(args.checkpoint, args.preset, args.episodes, args.level, args.seed, args.out, args.vx_max, args.wz_max,
+                args.robot)
         except ValueError as e:
             p.error(str(e))
     elif args.cmd == "student":

@@ -4,7 +4,9 @@ Fixed seeds, one terrain type per batch (flat, stairs up/down, slopes up/down, b
 difficulty level, >= 100 episodes each, deterministic policy (the actor's mean), no pushes.
 Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, wz in
 [-1, 1] rad/s), or up to ``vx_max``/``wz_max`` (the range the command curriculum has reached, say).
-Prints a table and writes JSON next to the checkpoint.
+``robot``: "randomised" draws training's domain-randomised variants (friction down to 0.4, +5 kg,
+gains +-15 %; a different draw per terrain), "nominal" is the robot description as it is (actuator
+latency still 0-20 ms). Prints a table and writes JSON next to the checkpoint.
 """
 from __future__ import annotations
 
@@ -23,10 +25,14 @@ from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config
 from training.terrain import TERRAIN_TYPES
 
+ROBOTS = ("randomised", "nominal")
+
 
 def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100, level: int = 2, seed: int = 123,
                      episode_s: float = 10.0, nthread: int = 2, vx_max: float | None = None,
-                     wz_max: float | None = None) -> dict:
+                     wz_max: float | None = None, robot: str = "randomised") -> dict:
+    if robot not in ROBOTS:
+        raise ValueError(f"robot must be one of {ROBOTS}, not {robot!r}")
     torch.set_num_threads(1)
     ckpt = TeacherCheckpoint.read(checkpoint)  # the physics it was trained with: residual origin, gain blend
     results = {}
@@ -34,7 +40,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg = env_config(preset, seed + t, nthread)
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
-                      dr=replace(cfg.dr, push_interval_s=1e9))
+                      dr=replace(cfg.dr, push_interval_s=1e9, variants=1 if robot == "nominal" else cfg.dr.variants))
         vx_hi, wz_hi = vx_max or cfg.commands.vx[1], wz_max or cfg.commands.wz[1]
         if not (0.2 < vx_hi <= cfg.commands.vx[1] and 0 < wz_hi <= cfg.commands.wz[1]):
             raise ValueError(f"vx_max must be in (0.2, {cfg.commands.vx[1]}] and wz_max in (0, {cfg.commands.wz[1]}]")
@@ -68,7 +74,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                 if done.all():
                     break
         env.close()
-        results[kind] = {"episodes": episodes, "level": lvl, "vx_range": [0.2, vx_hi], "wz_range": [-wz_hi, wz_hi],
+        results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi], "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
@@ -76,22 +82,23 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
 
 
 def format_table(results: dict) -> str:
-    rows = ["| terrain | episodes | level | commands | fall rate | vx error (m/s) | wz error (rad/s) |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| terrain | episodes | level | robot | commands | fall rate | vx error (m/s) | wz error (rad/s) |",
+            "|---|---|---|---|---|---|---|---|"]
     for kind, r in results.items():
         cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
-        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {cmd} | {100 * r['fall_rate']:.1f} % | "
+        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r.get('robot', 'randomised')} | {cmd} | {100 * r['fall_rate']:.1f} % | "
                     f"{r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 
 
 def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out: Path | None,
-        vx_max: float | None = None, wz_max: float | None = None) -> dict:
-    results = evaluate_teacher(checkpoint, preset, episodes, level, seed, vx_max=vx_max, wz_max=wz_max)
+        vx_max: float | None = None, wz_max: float | None = None, robot: str = "randomised") -> dict:
+    results = evaluate_teacher(checkpoint, preset, episodes, level, seed, vx_max=vx_max, wz_max=wz_max, robot=robot)
     table = format_table(results)
     print(table)
     out = out or checkpoint.with_name("eval_teacher.json")
-    out.write_text(json.dumps({"checkpoint": str(checkpoint), "preset": preset, "seed": seed, "results": results},
+    out.write_text(json.dumps({"checkpoint": str(checkpoint), "preset": preset, "seed": seed, "robot": robot,
+                               "results": results},
                               indent=2))
     out.with_suffix(".md").write_text(table + "\n")
     return results

@@ -253,6 +253,11 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
     assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
     assert out.with_suffix(".md").read_text().startswith("| terrain |")
+    nominal = run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, robot="nominal")
+    assert {r["robot"] for r in nominal.values()} == {"nominal"} and json.loads(out.read_text())["robot"] == "nominal"
+    assert "| nominal |" in out.with_suffix(".md").read_text()
+    with pytest.raises(ValueError, match="robot must be"):
+        run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, robot="heavy")
 
 
 def test_obstacle_rows_are_layouts_of_their_own_and_evaluation_draws_unseen_ones():
