@@ -1,7 +1,7 @@
 """``guidewalk-train eval-teacher``: velocity tracking and fall rate of the locomotion teacher per terrain.
 
-Fixed seeds, one terrain type per batch (flat, stairs up/down, slopes up/down, beam) at a chosen
-difficulty level, >= 100 episodes each, deterministic policy (the actor's mean), no pushes.
+Fixed seeds, one terrain type per batch and grid (flat, stairs up/down, slopes up/down, beam) at a
+chosen difficulty level, >= 100 episodes each, deterministic policy (the actor's mean), no pushes.
 Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, wz in
 [-1, 1] rad/s), or up to ``vx_max``/``wz_max`` (the range the command curriculum has reached, say).
 ``robot``: "randomised" draws training's domain-randomised variants (friction down to 0.4, +5 kg,
@@ -38,7 +38,10 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
     results = {}
     for t, kind in enumerate(tqdm(TERRAIN_TYPES, desc="eval-teacher", unit="terrain")):
         cfg = env_config(preset, seed + t, nthread)
+        # one terrain type per grid (as ``training.evaluate`` does): in the training grid a robot that
+        # wandered sideways off its tile met the 9-10 cm side edges of the neighbouring stairs and ramps
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
+                      terrain=replace(cfg.terrain, types=(kind,)),
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
                       dr=replace(cfg.dr, push_interval_s=1e9, variants=1 if robot == "nominal" else cfg.dr.variants))
         vx_hi, wz_hi = vx_max or cfg.commands.vx[1], wz_max or cfg.commands.wz[1]
@@ -47,7 +50,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg.commands = replace(cfg.commands, initial_vx_max=vx_hi, initial_wz_max=wz_hi, resample_s=(1e9, 1e9),
                                standing_fraction=0.0, vx=(0.2, vx_hi), wz=(-wz_hi, wz_hi))
         env = KuavoLocoEnv(cfg)
-        env.tile_type[:] = t
+        env.tile_type[:] = 0
         lvl = min(level, cfg.terrain.levels - 1)
         env.level[:] = lvl
         env._reset_envs(np.arange(episodes))
