@@ -106,6 +106,7 @@ class Run:
         self.stop_reason = ""
         self.extero = None
         self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
+        self.emulator_final: dict | None = None
 
     def event(self, kind: str, data: dict) -> None:
         self.events.append({"t": round(time.monotonic() - self.t0, 3), "kind": kind, **data})
@@ -160,6 +161,7 @@ class Run:
             # scored before the shutdown damp: a damped robot sags while the map lags behind it (on a loaded
             # box the run folder took long enough for that to read as 12 cm of height-scan error)
             self.extero_final = self.final_extero_report()
+            self.emulator_final = self.emulator_report()
             loop.request("damp", "shutdown")
             await asyncio.sleep(0.1)
             loop.stop()
@@ -423,6 +425,18 @@ class Run:
             return {"ok": False, "reason": f"health() failed: {e!r}"}
         return {"ok": h.ok, "reason": h.reason, "counters": h.counters}
 
+    def emulator_report(self) -> dict | None:
+        """The emulator's pacing at the end of a --sim run: a physics thread that fell behind wall time
+        (overruns, resyncs that drop simulated time) is a HIL result's context, as the tick figures are."""
+        if self.link is None:
+            return None
+        try:
+            s = self.link.control("status")
+        except Exception as e:  # an emulator that died must not cost the run folder
+            return {"error": repr(e)}
+        return {"sim_time_s": s.get("sim_time"), "rtf_last_s": s.get("rtf"), "max_lateness_ms": s.get("max_lateness_ms"),
+                "counters": s.get("counters")}
+
     def write_run_folder(self, loop: ControlLoop) -> None:
         out = self.args.out
         out.mkdir(parents=True, exist_ok=True)
@@ -436,7 +450,7 @@ class Run:
                    "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
                    "exteroception": self.extero_final,
-                   "joint_bus": self.bus_report(loop)}
+                   "joint_bus": self.bus_report(loop), "emulator": self.emulator_final}
         if self.args.sim and len(traj):
             from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene
 

@@ -112,7 +112,7 @@ class _Pending:
 class _Stats:
     def __init__(self) -> None:
         self.counters: dict[str, int] = {"cmd_received": 0, "cmd_applied": 0, "cmd_lost": 0, "cmd_reordered": 0,
-                                         "cmd_stale": 0, "overruns": 0, "published": 0}
+                                         "cmd_stale": 0, "overruns": 0, "resyncs": 0, "published": 0}
         self.rtf = 0.0
         self.max_lateness_ms = 0.0
         self.publish_ns = 0
@@ -345,6 +345,7 @@ class HardwareEmulator:
                         self.stats.counters["overruns"] += 1
                         self.stats.max_lateness_ms = max(self.stats.max_lateness_ms, lag / 1e6)
                         if lag > 100 * dt_ns:  # far behind: resynchronise rather than sprint
+                            self.stats.counters["resyncs"] += 1  # simulated time lost to wall time
                             t0, k = time.monotonic_ns(), 0
                 self._tick()
                 k += 1
@@ -411,7 +412,8 @@ class HardwareEmulator:
             return {"sim_time": self.sim.time}
         if op == "status":
             out = {"sim_time": self.sim.time, "clock": self.cfg.clock, "scene": self.sim.scene.name,
-                   "rtf": round(self.stats.rtf, 3), "paused": self._paused, "harness": self.sim.harness.engaged,
+                   "rtf": round(self.stats.rtf, 3), "max_lateness_ms": round(self.stats.max_lateness_ms, 2),
+                   "paused": self._paused, "harness": self.sim.harness.engaged,
                    "damping": self.sim.drives.damping, "counters": dict(self.stats.counters),
                    "bad_commands": dict(self._cmd_decoder.rejected), "faults": asdict(self.faults),
                    "fallen": self.sim.fallen(),

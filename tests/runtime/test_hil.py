@@ -22,6 +22,9 @@ def test_guidewalk_run_sim_writes_the_run_folder(tmp_path, sim_rig):
                 "goal_reached", "time_to_goal_s", "path_length_m", "min_obstacle_distance_m"):
         assert key in s
     assert s["final_state"] == "DAMP" and s["fell"] is False and s["ticks"] > 200
+    emu = s["emulator"]  # the emulator's pacing, read before the shutdown
+    assert emu["sim_time_s"] > 5.0 and emu["counters"]["cmd_applied"] > 200 and emu["max_lateness_ms"] >= 0.0
+    assert emu["counters"]["resyncs"] >= 0 and 0.0 < emu["rtf_last_s"] < 2.0
     assert (out / "trajectory.png").stat().st_size > 1000 and (out / "jitter.png").exists()
     from mcap.reader import make_reader
 
