@@ -216,6 +216,9 @@ def trajectory_figure(subject: Subject, seed: int, level: int, out: Path, robots
         ax.plot(rec.xy[:, 0], rec.xy[:, 1], color="tab:blue" if ok else "tab:red", lw=1, alpha=0.8)
     ax.add_patch(Circle((goal[0], goal[1]), 1.0, fill=False, color="tab:green", ls="--"))
     ax.plot(*start, "ko")
+    span = np.concatenate([np.stack([start, goal[:2]]), *(r.xy for r in records)])
+    ax.set_xlim(span[:, 0].min() - 1.0, span[:, 0].max() + 1.0)  # this tile, not the whole grid
+    ax.set_ylim(span[:, 1].min() - 1.0, span[:, 1].max() + 1.0)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
