@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from drivers.robot import ROBOT
-from runtime.config import DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config, with_desktop_rig
+from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config,
+                            with_desktop_rig)
 from runtime.control import ControlLoop, Goal
 from runtime.state_machine import NO_POLICY, Mode
 
@@ -48,7 +49,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="emulated motors damp after this long without a command (--sim; emulator default 100)")
     p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
                    help="--sim timing: the robot's watchdogs (default), or the slack a shared desktop needs "
-                        "(stale inputs after 300 ms, overruns of 20 ms ten in a row, emulated motors time out after 600 ms)")
+                        f"(stale inputs after {DESKTOP_RIG['watchdogs']['joint_state']['max_age_ms']:g} ms, overruns of "
+                        f"{DESKTOP_RIG['safety']['overrun_ms']:g} ms {DESKTOP_RIG['safety']['overruns_to_damp']} in a row, "
+                        f"emulated motors time out after {DESKTOP_RIG_MOTOR_TIMEOUT_MS:g} ms)")
     p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
@@ -434,8 +437,8 @@ class Run:
             s = self.link.control("status")
         except Exception as e:  # an emulator that died must not cost the run folder
             return {"error": repr(e)}
-        return {"sim_time_s": s.get("sim_time"), "rtf_last_s": s.get("rtf"), "max_lateness_ms": s.get("max_lateness_ms"),
-                "counters": s.get("counters")}
+        return {"sim_time_s": s.get("sim_time"), "rtf_last_s": s.get("rtf"),
+                "max_lateness_ms": s.get("max_lateness_ms"), "counters": s.get("counters")}
 
     def write_run_folder(self, loop: ControlLoop) -> None:
         out = self.args.out

@@ -81,9 +81,10 @@ class RuntimeConfig:
 
 # ``guidewalk-run --sim --rig desktop``: timing slack for hardware-in-the-loop on a shared desktop, where
 # the emulator, the perception process and the runtime compete for a few cores and a thread stalls for
-# 50-200 ms now and then (clean-clone CI runs saw 160-195 ms); the robot's defaults (stale joints after 50 ms, motors that damp after 100 ms
-# without a command) then fire although nothing is wrong. The slack keeps the order of the robot's safety
-# chain (the runtime notices a stale input before the motors give up on it), with six times the room.
+# 50-200 ms now and then (clean-clone CI runs saw 160-195 ms); the robot's defaults (stale joints after
+# 50 ms, motors that damp after 100 ms without a command) then fire although nothing is wrong. The slack
+# keeps the order of the robot's safety chain (the runtime notices a stale input before the motors give
+# up on it), with six times the room.
 DESKTOP_RIG: dict[str, Any] = {
     "watchdogs": {k: {"max_age_ms": 300.0, "action": "damp"} for k in ("joint_state", "imu")},
     "safety": {"overrun_ms": 20.0, "overruns_to_damp": 10},  # a tick late by a whole period, ten in a row

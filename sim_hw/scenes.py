@@ -569,35 +569,36 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
 
     rng = np.random.default_rng(seed)
     placed: list[tuple[float, float, float]] = []  # bounding circles
-    boxes, cylinders = [], []
-    walls = [(float(rng.uniform(0.4, 0.7)), float(rng.uniform(0.1, 0.2)), float(rng.uniform(-math.pi, math.pi)),
-              float(rng.uniform(0.8, 1.2))) for _ in range(n_walls)]  # half-length, half-thickness, yaw, height
-    for n in range(-n_walls, n_boxes + n_cylinders):
-        is_box = n < n_boxes
-        if n < 0:
-            hx, hy, yaw, tall = walls[n + n_walls]
-            bound = math.hypot(hx, hy)
-        elif is_box:
-            tall = float(rng.uniform(0.5, 1.2))
-            hx, hy = (float(v) for v in rng.uniform(0.1, 0.3, size=2))
-            yaw = float(rng.uniform(-math.pi, math.pi))
-            bound = math.hypot(hx, hy)
-        else:
-            tall = float(rng.uniform(0.5, 1.2))
-            bound = float(rng.uniform(0.1, 0.3))
+
+    def place(bound: float) -> tuple[float, float]:
+        """A centre for a footprint of bounding radius ``bound``, clear of start, goal and the placed ones."""
         for _ in range(2000):
             cx, cy = float(rng.uniform(xmin + bound, xmax - bound)), float(rng.uniform(ymin + bound, ymax - bound))
             if (all(math.hypot(cx - px, cy - py) - bound >= _OBSTACLES_CLEARANCE
                     for px, py in (_OBSTACLES_START, _OBSTACLES_GOAL))
                     and all(math.hypot(cx - px, cy - py) - bound - pr >= min_gap for px, py, pr in placed)):
-                break
+                placed.append((cx, cy, bound))
+                return cx, cy
+        raise ValueError(f"could not place {n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders in region "
+                         f"{region} with min_gap={min_gap}: use fewer obstacles, a larger region or a smaller gap")
+
+    boxes, cylinders = [], []
+    walls = [(float(rng.uniform(0.4, 0.7)), float(rng.uniform(0.1, 0.2)), float(rng.uniform(-math.pi, math.pi)),
+              float(rng.uniform(0.8, 1.2))) for _ in range(n_walls)]  # half-length, half-thickness, yaw, height
+    for n, (hx, hy, yaw, tall) in enumerate(walls):
+        cx, cy = place(math.hypot(hx, hy))
+        boxes.append(Box(f"obs_wall_{n}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
+    for n in range(n_boxes + n_cylinders):
+        is_box = n < n_boxes
+        tall = float(rng.uniform(0.5, 1.2))
+        if is_box:
+            hx, hy = (float(v) for v in rng.uniform(0.1, 0.3, size=2))
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            bound = math.hypot(hx, hy)
         else:
-            raise ValueError(f"could not place {n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders in region {region} "
-                             f"with min_gap={min_gap}: use fewer obstacles, a larger region or a smaller gap")
-        placed.append((cx, cy, bound))
-        if n < 0:
-            boxes.append(Box(f"obs_wall_{n + n_walls}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
-        elif is_box:
+            bound = float(rng.uniform(0.1, 0.3))
+        cx, cy = place(bound)
+        if is_box:
             boxes.append(Box(f"obs_box_{n}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
         else:
             cylinders.append(Cylinder(f"obs_cyl_{n - n_boxes}", (cx, cy), bound, tall))

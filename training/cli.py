@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from training.eval_teacher import ROBOTS
+from training.physics_backend import PHYSICS
 from training.student import ABLATIONS
 from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS
@@ -31,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", type=Path, default=None, help="JSON path (default next to the checkpoint)")
     e.add_argument("--vx-max", type=float, default=None, help="commands up to this (default the full 1 m/s)")
     e.add_argument("--wz-max", type=float, default=None, help="turn commands up to this (default 1 rad/s)")
-    e.add_argument("--robot", choices=("randomised", "nominal"), default="randomised",
+    e.add_argument("--robot", choices=ROBOTS, default="randomised",
                    help="training's domain-randomised variants, or the robot description as it is")
     s = sub.add_parser("student", help="Stage 1 (DAgger) + Stage 2 (PPO + BC) from a teacher checkpoint, then export")
     s.add_argument("--teacher", type=Path, required=True, help="locomotion-teacher checkpoint (latest.pt)")
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--level", type=int, default=1,
                    help="terrain difficulty: a level of the training curriculum (0 = easiest)")
     v.add_argument("--name", default="ours", help="row name in the table")
-    v.add_argument("--physics", choices=("rollout", "emulator"), default="rollout",
+    v.add_argument("--physics", choices=PHYSICS, default="rollout",
                    help="training's physics, or the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow)")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     args = p.parse_args(argv)

@@ -30,7 +30,7 @@ from drivers.robot import ROBOT
 from policy.contract import DEFAULT_CONTRACT
 from perception.height_scan import HeightScanGrid
 from sim_hw.mjcf import build_mjcf, home_qpos
-from training.physics_backend import EmulatorDriveBackend, RolloutBackend
+from training.physics_backend import PHYSICS, EmulatorDriveBackend, RolloutBackend
 from training.reference_gait import ReferenceGait
 from training.rewards import REWARD_TERMS, RewardConfig
 from training.terrain import TerrainConfig, TerrainGrid
@@ -235,7 +235,7 @@ class KuavoLocoEnv(VecEnv):
         elif cfg.physics == "emulator":
             self.backend = EmulatorDriveBackend(variants, self.num_envs, cfg.decimation)
         else:
-            raise ValueError(f"physics must be 'rollout' or 'emulator', not {cfg.physics!r}")
+            raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength

@@ -77,7 +77,8 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                 if done.all():
                     break
         env.close()
-        results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi], "wz_range": [-wz_hi, wz_hi],
+        results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
+                         "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
@@ -89,8 +90,8 @@ def format_table(results: dict) -> str:
             "|---|---|---|---|---|---|---|---|"]
     for kind, r in results.items():
         cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
-        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r.get('robot', 'randomised')} | {cmd} | {100 * r['fall_rate']:.1f} % | "
-                    f"{r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
+        rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r['robot']} | {cmd} | "
+                    f"{100 * r['fall_rate']:.1f} % | {r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 
 

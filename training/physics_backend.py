@@ -18,6 +18,9 @@ from drivers.pd_law import pd_torque
 from drivers.robot import ROBOT
 
 
+PHYSICS = ("rollout", "emulator")  # the backends an env can be built on (``EnvConfig.physics``)
+
+
 class PhysicsBackend(Protocol):
     nstate: int
     nsensor: int
@@ -98,6 +101,7 @@ class EmulatorDriveBackend:
         self.variant_of_env = np.arange(num_envs) % len(self.variants)
         self._data = mujoco.MjData(self._motor_models[0])
         self._velocity_limit = ROBOT.velocity_limit
+        self._zero = np.zeros(base.nu)  # no velocity target, no feed-forward torque
         self._state_out = np.zeros((num_envs, nstep, self.nstate))
         self._sens_out = np.zeros((num_envs, nstep, self.nsensor))
 
@@ -115,14 +119,13 @@ class EmulatorDriveBackend:
         self.variant_of_env[env_ids] = variant_ids
 
     def step(self, state: np.ndarray, control: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d, spec, vel_limit = self._data, StateLayout.SPEC, self._velocity_limit
+        d, spec, vel_limit, zero = self._data, StateLayout.SPEC, self._velocity_limit, self._zero
         for i in range(self.num_envs):
             k = self.variant_of_env[i]
             source, model = self.variants[k], self._motor_models[k]
             kp, kd = source.actuator_gainprm[:, 0], -source.actuator_biasprm[:, 2]
             effort = source.actuator_forcerange[:, 1]
             mujoco.mj_setState(model, d, state[i], spec)
-            zero = np.zeros_like(kp)
             for s in range(self.nstep):
                 for _ in range(self.substeps):
                     d.ctrl[:] = pd_torque(control[i, s], d.qpos[7:], zero, d.qvel[6:], kp, kd, zero, effort, vel_limit)
