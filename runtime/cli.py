@@ -24,6 +24,7 @@ from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeCo
                             with_desktop_rig)
 from runtime.control import ControlLoop, Goal
 from runtime.state_machine import NO_POLICY, Mode
+from sim_hw.scenes import SCENE_NAMES
 
 log = logging.getLogger("guidewalk")
 
@@ -35,7 +36,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sim", action="store_true", help="hardware-in-the-loop against guidewalk-sim-hw")
     p.add_argument("--connect", metavar="ENDPOINT", help="use a running emulator (tcp/127.0.0.1:PORT) instead of a child")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
-    p.add_argument("--scene", default="course", help="emulator scene (--sim)")
+    p.add_argument("--scene", default="course", choices=SCENE_NAMES, help="emulator scene (--sim)")
     p.add_argument("--goal", metavar="X,Y,YAW", help="walk to this goal once standing (odometry frame)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")

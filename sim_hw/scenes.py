@@ -544,6 +544,42 @@ def _beam(width: float = 0.25, length: float = 4.0, height: float = 0.15, start_
 _OBSTACLES_START, _OBSTACLES_GOAL, _OBSTACLES_CLEARANCE = (0.0, 0.0), (8.0, 0.0), 1.0
 
 
+class _Placer:
+    """Rejection sampling of footprint centres on bounding circles: inside the region, >= 1 m from the
+    start and the goal, and >= min_gap from every circle placed or reserved before."""
+
+    def __init__(self, rng: np.random.Generator, region: tuple[float, float, float, float], min_gap: float,
+                 goal: tuple[float, float], what: str):
+        self.rng, self.region, self.min_gap, self.goal, self.what = rng, region, min_gap, goal, what
+        self.placed: list[tuple[float, float, float]] = []
+
+    def reserve(self, cx: float, cy: float, bound: float) -> None:
+        self.placed.append((cx, cy, bound))
+
+    def place(self, bound: float) -> tuple[float, float]:
+        xmin, xmax, ymin, ymax = self.region
+        for _ in range(2000):
+            cx, cy = float(self.rng.uniform(xmin + bound, xmax - bound)), float(self.rng.uniform(ymin + bound, ymax - bound))
+            if (all(math.hypot(cx - px, cy - py) - bound >= _OBSTACLES_CLEARANCE for px, py in (_OBSTACLES_START, self.goal))
+                    and all(math.hypot(cx - px, cy - py) - bound - pr >= self.min_gap for px, py, pr in self.placed)):
+                self.reserve(cx, cy, bound)
+                return cx, cy
+        raise ValueError(f"could not place {self.what} in region {self.region} with min_gap={self.min_gap}: "
+                         "use fewer obstacles, a larger region or a smaller gap")
+
+
+def _region(region: tuple[float, float, float, float], min_gap: float) -> tuple[float, float, float, float]:
+    if not isinstance(region, (tuple, list)) or len(region) != 4:
+        raise ValueError(f"region must be (xmin, xmax, ymin, ymax), got {region!r}")
+    _check_finite("region", region)
+    xmin, xmax, ymin, ymax = map(float, region)
+    if xmax - xmin < 1.0 or ymax - ymin < 1.0:
+        raise ValueError(f"region must be at least 1 m in x and y, got {region!r}")
+    if isinstance(min_gap, bool) or not isinstance(min_gap, (int, float)) or not (0 <= min_gap < 1e3):
+        raise ValueError(f"min_gap must be a finite number >= 0, got {min_gap!r}")
+    return xmin, xmax, ymin, ymax
+
+
 def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
                region: tuple[float, float, float, float] = (1.0, 7.0, -2.5, 2.5),
                min_gap: float = 0.6, seed: int = 0, n_walls: int = 0) -> dict:
@@ -558,35 +594,16 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
     _count("n_cylinders", n_cylinders, 0)
     _count("n_walls", n_walls, 0)
     _count("seed", seed, 0)
-    if not isinstance(region, (tuple, list)) or len(region) != 4:
-        raise ValueError(f"region must be (xmin, xmax, ymin, ymax), got {region!r}")
-    _check_finite("region", region)
-    xmin, xmax, ymin, ymax = map(float, region)
-    if xmax - xmin < 1.0 or ymax - ymin < 1.0:
-        raise ValueError(f"region must be at least 1 m in x and y, got {region!r}")
-    if isinstance(min_gap, bool) or not isinstance(min_gap, (int, float)) or not (0 <= min_gap < 1e3):
-        raise ValueError(f"min_gap must be a finite number >= 0, got {min_gap!r}")
-
+    xmin, xmax, ymin, ymax = _region(region, min_gap)
     rng = np.random.default_rng(seed)
-    placed: list[tuple[float, float, float]] = []  # bounding circles
-
-    def place(bound: float) -> tuple[float, float]:
-        """A centre for a footprint of bounding radius ``bound``, clear of start, goal and the placed ones."""
-        for _ in range(2000):
-            cx, cy = float(rng.uniform(xmin + bound, xmax - bound)), float(rng.uniform(ymin + bound, ymax - bound))
-            if (all(math.hypot(cx - px, cy - py) - bound >= _OBSTACLES_CLEARANCE
-                    for px, py in (_OBSTACLES_START, _OBSTACLES_GOAL))
-                    and all(math.hypot(cx - px, cy - py) - bound - pr >= min_gap for px, py, pr in placed)):
-                placed.append((cx, cy, bound))
-                return cx, cy
-        raise ValueError(f"could not place {n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders in region "
-                         f"{region} with min_gap={min_gap}: use fewer obstacles, a larger region or a smaller gap")
+    placer = _Placer(rng, (xmin, xmax, ymin, ymax), min_gap, _OBSTACLES_GOAL,
+                     f"{n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders")
 
     boxes, cylinders = [], []
     walls = [(float(rng.uniform(0.4, 0.7)), float(rng.uniform(0.1, 0.2)), float(rng.uniform(-math.pi, math.pi)),
               float(rng.uniform(0.8, 1.2))) for _ in range(n_walls)]  # half-length, half-thickness, yaw, height
     for n, (hx, hy, yaw, tall) in enumerate(walls):
-        cx, cy = place(math.hypot(hx, hy))
+        cx, cy = placer.place(math.hypot(hx, hy))
         boxes.append(Box(f"obs_wall_{n}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
     for n in range(n_boxes + n_cylinders):
         is_box = n < n_boxes
@@ -597,13 +614,45 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
             bound = math.hypot(hx, hy)
         else:
             bound = float(rng.uniform(0.1, 0.3))
-        cx, cy = place(bound)
+        cx, cy = placer.place(bound)
         if is_box:
             boxes.append(Box(f"obs_box_{n}", (cx, cy, tall / 2), (hx, hy, tall / 2), (0.0, 0.0, yaw), "obstacle"))
         else:
             cylinders.append(Cylinder(f"obs_cyl_{n - n_boxes}", (cx, cy), bound, tall))
     return dict(boxes=tuple(boxes), cylinders=tuple(cylinders), goal=(*_OBSTACLES_GOAL, 0.0),
                 extent=(min(-1.0, xmin), max(9.0, xmax), min(-1.0, ymin), max(1.0, ymax)))
+
+
+def _detour(wall_length: float = 1.2, wall_distance: float = 2.5, offset: float = 0.0, yaw_deg: float = 0.0,
+            n_posts: int = 0, goal_x: float = 5.0, min_gap: float = 0.8, seed: int = 0) -> dict:
+    """The obstacle-in-between case: flat ground, the goal goal_x ahead, and a wall (0.3 m thick, 1 m
+    tall) across the straight line at wall_distance, its centre `offset` to the side and turned yaw_deg
+    from square to the line; n_posts seeded posts (r 0.1-0.2 m) stand in the region around it.
+
+    A random field rarely puts its obstacle on the line to the goal; a student that never met one there
+    walked straight into it (behaviour cloning averages the teacher's go-left and go-right)."""
+    _positive(wall_length=wall_length, wall_distance=wall_distance, goal_x=goal_x)
+    _count("n_posts", n_posts, 0)
+    _count("seed", seed, 0)
+    _check_finite("offset, yaw_deg", (offset, yaw_deg))
+    half = wall_length / 2
+    if not (abs(offset) < half and abs(yaw_deg) <= 60.0):
+        raise ValueError(f"the wall must cross the line to the goal: need |offset| < wall_length/2 and "
+                         f"|yaw_deg| <= 60, got offset={offset!r}, yaw_deg={yaw_deg!r}")
+    if not (_OBSTACLES_CLEARANCE + half <= wall_distance <= goal_x - _OBSTACLES_CLEARANCE - half):
+        raise ValueError(f"wall_distance must leave 1 m to the start and to the goal, got {wall_distance!r} "
+                         f"for wall_length={wall_length!r}, goal_x={goal_x!r}")
+    yaw = math.radians(yaw_deg)
+    wall = Box("detour_wall", (wall_distance, offset, 0.5), (0.15, half, 0.5), (0.0, 0.0, yaw), "obstacle")
+    placer = _Placer(np.random.default_rng(seed), _region((0.5, goal_x + 0.5, -1.8, 1.8), min_gap), min_gap,
+                     (goal_x, 0.0), f"{n_posts} posts beside the wall")
+    placer.reserve(wall_distance, offset, math.hypot(0.15, half))
+    posts = []
+    for n in range(n_posts):
+        r = float(placer.rng.uniform(0.1, 0.2))
+        posts.append(Cylinder(f"detour_post_{n}", placer.place(r), r, 1.0))
+    return dict(boxes=(wall,), cylinders=tuple(posts), goal=(goal_x, 0.0, 0.0),
+                extent=(-1.0, goal_x + 1.5, -2.0, 2.0))
 
 
 def _course() -> dict:
@@ -621,7 +670,8 @@ def _course() -> dict:
 
 _BUILDERS: dict[str, Callable[..., dict]] = {
     "flat": _flat, "stairs_up": _stairs_up, "stairs_down": _stairs_down, "slope_up": _slope_up,
-    "slope_down": _slope_down, "beam": _beam, "obstacles": _obstacles, "course": _course,
+    "slope_down": _slope_down, "beam": _beam, "obstacles": _obstacles, "detour": _detour,
+    "course": _course,
 }
 SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 

@@ -1,6 +1,7 @@
 """``guidewalk-train eval``: an exported student on fixed scenes, scored the paper's way.
 
-Scenes: the obstacle field (NSR, T, PO, trajectory smoothness) and the six terrains (TSR), each at a
+Scenes: the obstacle field (NSR, T, PO, trajectory smoothness), the detour (a wall across the line to
+the goal: NSR, T, PO, beside the table) and the six terrains (TSR), each at a
 fixed difficulty level and seed, ``envs`` robots per scene, deterministic policy (the TorchScript
 file, loaded through the contract check). Joint acceleration is the mean over 400-step rollouts on
 the terrains. Writes ``eval.json``, ``eval.md`` (the layout of the paper's Table 1, one row per
@@ -33,7 +34,8 @@ from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation
 from training.nav_env import KuavoNavEnv, NavConfig
 from training.terrain import TERRAIN_TYPES, TerrainConfig
 
-SCENES = ("obstacles", *TERRAIN_TYPES)
+NAV_SCENES = ("obstacles", "detour")  # scored by navigation metrics; "detour" is the HIL acceptance case
+SCENES = (*NAV_SCENES, *TERRAIN_TYPES)
 PAPER_TABLE1 = {  # GuideWalk, paper Table 1
     "T": 15.51, "NSR": 99.0, "PO": 0.65, "flat": 100.0, "stairs_up": 96.8, "stairs_down": 98.5,
     "slope_up": 98.8, "slope_down": 96.9, "beam": 99.8}
@@ -41,7 +43,7 @@ JOINT_ACC_STEPS = 400
 # Difficulty levels are those of the training curriculum (the teacher's TerrainConfig): level l of a
 # scene has the terrain parameters of curriculum level l, difficulty l / (EVAL_LEVELS - 1).
 EVAL_LEVELS = TerrainConfig().levels
-# Obstacle fields: EVAL_OBSTACLE_LAYOUTS layouts per level, seeded from a range training never draws
+# Obstacle fields and detours: EVAL_OBSTACLE_LAYOUTS layouts per level, seeded from a range training never draws
 # from (training's obstacle seeds are small: obstacle_seed 0 + level * rows + row), the robots dealt
 # round-robin over them.
 EVAL_OBSTACLE_SEED = 1_000_000
@@ -91,7 +93,7 @@ class Subject:
 def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, spawn_yaw: float = 0.5,
                same_start: bool = False, physics: str = "rollout") -> KuavoNavEnv:
     difficulty(level)
-    rows = EVAL_OBSTACLE_LAYOUTS if scene == "obstacles" and not same_start else 1
+    rows = EVAL_OBSTACLE_LAYOUTS if scene in NAV_SCENES and not same_start else 1
     cfg = NavConfig(spawn_yaw=spawn_yaw)
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
@@ -179,6 +181,8 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
         if scene == "obstacles":
             result.update(navigation_metrics(records))
             result["smoothness"] = float(np.mean([trajectory_smoothness(r.xy) for r in records]))
+        elif scene == "detour":
+            result["detour"] = navigation_metrics(records)
         else:
             result[scene] = terrain_success_rate(records)
             env_acc = _scene_env(scene, envs, seed + 1, level, subject, physics=physics)

@@ -55,7 +55,11 @@ class NavConfig:
     # The guidance stops the teacher 0.4 m from the goal, inside the paper's 0.5 m reach radius (its goal
     # reward; the runtime's goal_tolerance_m), not at the sandbox's 0.2 m: a student that passed 0.3 m
     # from the goal was labelled to walk on, circled the goal and never learnt to stop there.
-    dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4))
+    # A 3 s horizon (the 3 m sensing range at 1 m/s) and 0.15 m of V_a margin: with 2 s and 0.05 m the
+    # composite teacher arrived in 73 % of level-1 detours (27 % timed out in front of the wall's
+    # local minimum), with these in 94 %; level-1 obstacle fields stayed at 83-84 % (64 robots each).
+    dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4, horizon=3.0,
+                                                             safety_margin=0.15))
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's

@@ -34,13 +34,13 @@ from training.terrain import TERRAIN_TYPES, TerrainConfig
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
 
 PRESETS: dict[str, dict] = {
-    "smoke": {"envs": 8, "levels": 1, "obstacle_rows": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2,
+    "smoke": {"envs": 8, "levels": 1, "obstacle_rows": 1, "detour_rows": 1, "dagger": DAggerConfig(rounds=2, steps_per_round=6, batch_size=32, buffer_capacity=512, updates_per_round=2,
                                          teacher_rounds=1),
               "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2, "lr": 1e-3, "critic_warmup": 1},
     # cpu: a tenth of the paper's learning rate and 20 critic-only updates first (see training.finetune.PPOBC)
-    "cpu": {"envs": 128, "levels": 3, "obstacle_rows": 3, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
+    "cpu": {"envs": 128, "levels": 3, "obstacle_rows": 3, "detour_rows": 2, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
             "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4, "lr": 1e-4, "critic_warmup": 20},
-    "paper": {"envs": 2048, "levels": 10, "obstacle_rows": 3, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
+    "paper": {"envs": 2048, "levels": 10, "obstacle_rows": 3, "detour_rows": 2, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
                                                                  batch_size=12288, updates_per_round=20),
               "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4, "lr": 1e-3, "critic_warmup": 0},
 }
@@ -72,10 +72,11 @@ class StudentRun:
 
 def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: int = 2,
                navigation_guidance: bool = True, num_envs: int | None = None) -> NavConfig:
-    """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid, each
-    a different layout at every level: a student that saw one layout per level learnt those layouts."""
+    """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid and
+    walls across the line to the goal ``detour_rows``, each a different layout at every level: a student
+    that saw one layout per level learnt those layouts."""
     p = PRESETS[preset]
-    types = ("obstacles",) * p["obstacle_rows"] + TERRAIN_TYPES
+    types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
     cfg = NavConfig(navigation_guidance=navigation_guidance)
     cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,

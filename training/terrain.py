@@ -14,7 +14,7 @@ import numpy as np
 from sim_hw.scenes import Box, Cylinder, HeightGrid, Scene, build_scene
 
 TERRAIN_TYPES = ("flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam")
-NAV_TERRAIN_TYPES = ("obstacles", *TERRAIN_TYPES)  # the navigation task adds clutter to the terrains
+NAV_TERRAIN_TYPES = ("obstacles", "detour", *TERRAIN_TYPES)  # the navigation task adds clutter to the terrains
 
 
 @dataclass(frozen=True)
@@ -24,8 +24,8 @@ class TerrainConfig:
     tile_length: float = 8.0
     tile_width: float = 4.0
     grid_resolution: float = 0.02  # height lookup grid for training (exact scene heights, sampled)
-    # Obstacle tile (level l, row t) is laid out with seed obstacle_seed + l * len(types) + t: every
-    # obstacle row of a grid is a different layout, and evaluation draws from a seed range of its own.
+    # Obstacle and detour tile (level l, row t) is laid out with seed obstacle_seed + l * len(types) + t:
+    # every such row of a grid is a different layout, and evaluation draws from a seed range of its own.
     obstacle_seed: int = 0
 
     def validate(self) -> None:
@@ -51,6 +51,11 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
         n = 1 + round(2 * d)
         return dict(n_boxes=n, n_cylinders=n + 1, n_walls=int(d >= 0.5), region=(1.0, 5.5, -half, half),
                     min_gap=0.6, seed=seed)
+    if kind == "detour":  # a wall across the line to the goal, longer and with posts beside it with the level
+        rng = np.random.default_rng(seed)
+        return dict(wall_length=round(float(rng.uniform(0.8, 1.2 + 0.6 * d)), 3),
+                    wall_distance=round(float(rng.uniform(2.0, 3.0)), 3), offset=round(float(rng.uniform(-0.25, 0.25)), 3),
+                    yaw_deg=round(float(rng.uniform(-30.0, 30.0)), 1), n_posts=round(2 * d), seed=seed)
     if kind == "beam":
         return dict(width=round(0.6 - 0.35 * d, 3), length=5.0, height=round(0.03 + 0.12 * d, 3), start_x=1.0)
     return {}

@@ -273,6 +273,27 @@ def test_course_blocks_straight_line():
     assert steps[:2] == [0.08, 0.16]
 
 
+def test_detour_wall_blocks_the_line_and_leaves_a_way_round():
+    s = build_scene("detour")
+    assert s == build_scene("detour") and s.goal == (5.0, 0.0, 0.0) and s.params["wall_length"] == 1.2
+    line = np.linspace(0.0, 5.0, 501)
+    assert s.distance_to_obstacles(line, np.zeros_like(line)).min() == 0.0  # in between
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        length, distance = rng.uniform(0.8, 1.8), rng.uniform(2.0, 3.0)
+        d = build_scene("detour", seed, wall_length=length, wall_distance=distance, offset=rng.uniform(-0.3, 0.3),
+                        yaw_deg=rng.uniform(-30, 30), n_posts=2)
+        (wall,), posts = d.boxes, d.cylinders
+        assert wall.kind == "obstacle" and len(posts) == 2 and d.height_at(0.0, 0.0) == 0.0
+        assert d.distance_to_obstacles(line, np.zeros_like(line)).min() == 0.0
+        assert d.distance_to_obstacles(0.0, 0.0) >= 1.0 and d.distance_to_obstacles(5.0, 0.0) >= 1.0
+        # the posts stand >= 0.8 m clear of the wall's bounding circle: a 0.7 m wide robot passes
+        for p in posts:
+            assert math.hypot(p.center[0] - distance, p.center[1] - wall.center[1]) - p.radius \
+                - math.hypot(0.15, length / 2) >= 0.8 - 1e-9
+    assert build_scene("detour", 1, n_posts=2).cylinders != build_scene("detour", 2, n_posts=2).cylinders
+
+
 # ---- MuJoCo agreement ---------------------------------------------------------------------------------
 
 def tilted_scene() -> Scene:
@@ -374,6 +395,12 @@ def test_height_grid_bilinear_and_clamped():
     ("obstacles", {"min_gap": -0.1}, "min_gap"),
     ("obstacles", {"n_boxes": 40, "n_cylinders": 40}, "could not place"),
     ("course", {"seed_": 1}, "valid parameters: none"),
+    ("detour", {"offset": 0.7}, "must cross the line"),
+    ("detour", {"yaw_deg": 75.0}, "must cross the line"),
+    ("detour", {"wall_distance": 1.1}, "leave 1 m"),
+    ("detour", {"wall_distance": 4.2}, "leave 1 m"),
+    ("detour", {"wall_length": 0.0}, "wall_length"),
+    ("detour", {"n_posts": 60}, "could not place 60 posts"),
 ])
 def test_bad_names_and_params_raise(name, params, match):
     with pytest.raises(ValueError, match=match):

@@ -235,7 +235,8 @@ def test_eval_scores_the_composite_teacher_on_the_same_scenes(teacher_ckpt):
 
     result = evaluate(teacher_ckpt, envs=2, seed=0, level=0, teacher=True)
     assert result["subject"] == "composite teacher" and result["provenance"]["teacher"] == str(teacher_ckpt)
-    assert set(result["outcomes"]) == {"obstacles", "flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam"}
+    assert set(result["outcomes"]) == {"obstacles", "detour", "flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam"}
+    assert set(result["detour"]) == {"NSR", "T", "PO"}
     assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
 
 
@@ -260,23 +261,25 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, robot="heavy")
 
 
-def test_obstacle_rows_are_layouts_of_their_own_and_evaluation_draws_unseen_ones():
+@pytest.mark.parametrize("kind", ["obstacles", "detour"])
+def test_obstacle_rows_are_layouts_of_their_own_and_evaluation_draws_unseen_ones(kind, teacher_ckpt):
     from training.evaluate import EVAL_OBSTACLE_LAYOUTS, EVAL_OBSTACLE_SEED
     from training.student import PRESETS
-    from training.terrain import TERRAIN_TYPES, TerrainConfig, TerrainGrid
+    from training.terrain import TerrainConfig, TerrainGrid
 
     def layouts(cfg: TerrainConfig, level: int) -> list[np.ndarray]:
         grid, out = TerrainGrid.build(cfg), []
-        for row, kind in enumerate(cfg.types):
-            if kind == "obstacles":
+        for row, row_kind in enumerate(cfg.types):
+            if row_kind == kind:
                 c = grid.scene.obstacle_circles()
                 near = np.hypot(*(c[:, :2] - grid.origins[level, row]).T) < 6.0
                 out.append(np.round(c[near] - (*grid.origins[level, row], 0.0), 3))
         return out
 
-    rows = PRESETS["cpu"]["obstacle_rows"]
-    train = TerrainConfig(types=("obstacles",) * rows + TERRAIN_TYPES, levels=PRESETS["cpu"]["levels"])
-    held_out = TerrainConfig(types=("obstacles",) * EVAL_OBSTACLE_LAYOUTS, levels=train.levels,
+    rows = PRESETS["cpu"]["obstacle_rows" if kind == "obstacles" else "detour_rows"]
+    train = nav_config("cpu", TeacherCheckpoint.read(teacher_ckpt)).env.terrain
+    assert train.types.count(kind) == rows
+    held_out = TerrainConfig(types=(kind,) * EVAL_OBSTACLE_LAYOUTS, levels=train.levels,
                              obstacle_seed=EVAL_OBSTACLE_SEED)
     for level in range(train.levels):
         seen, unseen = layouts(train, level), layouts(held_out, level)
