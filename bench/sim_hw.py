@@ -1,4 +1,5 @@
-"""Emulator figures: raw mj_step time, real-time factor at 1 kHz with sensors over zenoh, publish cost.
+"""Emulator figures: raw mj_step time, real-time factor at 1 kHz with sensors over zenoh, publish cost,
+and the paced physics thread's lateness with the head depth camera rendered on a thread vs in a child process.
 
 Run: python bench/sim_hw.py [--seconds 5]. Prints one line per figure and a JSON summary line.
 """
@@ -20,6 +21,7 @@ from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT
 from drivers.zenoh_bus import ZenohImu, ZenohJointBus
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
+from sim_hw.depth_camera import DepthCameraConfig
 from sim_hw.emulator import EmulatorConfig, HardwareEmulator
 from sim_hw.physics import EmulatedRobot
 
@@ -70,6 +72,24 @@ def emulator_rtf(scene: str, seconds: float) -> dict:
             "messages_per_sim_s": (pub1 - pub0) / (sim1 - sim0), "states_received": received}
 
 
+def paced_lateness(scene: str, seconds: float, isolation: str | None) -> dict:
+    """Real-time (paced) emulator with the depth camera rendered per ``isolation`` (None: no camera):
+    late physics steps (> 2 ms behind) per second, worst lateness, resyncs, camera rate."""
+    cfg = EmulatorConfig(scene=scene, endpoint=loopback_endpoint(free_port()), prefix="bench",
+                         depth_camera=isolation is not None,
+                         depth=DepthCameraConfig(isolation=isolation or "process"))
+    emu = HardwareEmulator(cfg)
+    emu.start()
+    c0, w0 = emu.stats.counters["overruns"], time.monotonic()
+    time.sleep(seconds)
+    c1, w1 = emu.stats.counters["overruns"], time.monotonic()
+    out = {"late_steps_per_s": (c1 - c0) / (w1 - w0), "max_lateness_ms": emu.stats.max_lateness_ms,
+           "resyncs": emu.stats.counters["resyncs"],
+           "camera_hz": emu._depth.stats.rate_hz() if emu._depth is not None else 0.0}
+    emu.stop()
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seconds", type=float, default=5.0)
@@ -81,7 +101,15 @@ def main() -> None:
     print(f"emulator real-time factor at 1 kHz, encoders+IMU 500 Hz + GT 100 Hz over zenoh, unpaced: {r['rtf']:.2f}"
           f"  (goal >= 2.0)")
     print(f"per-message publish cost: {r['publish_us']:.1f} us ({r['messages_per_sim_s']:.0f} messages per sim second)")
-    print(json.dumps({"mj_step_us": round(step, 2), **{k: round(v, 3) for k, v in r.items()}}))
+    paced = {name: paced_lateness(args.scene, args.seconds + 5.0, iso)
+             for name, iso in (("no camera", None), ("camera thread", "thread"), ("camera process", "process"))}
+    for name, f in paced.items():
+        print(f"paced 1 kHz, {name:14s}: {f['late_steps_per_s']:6.1f} late steps/s, worst {f['max_lateness_ms']:6.1f} ms, "
+              f"{f['resyncs']} resyncs, camera {f['camera_hz']:.1f} Hz")
+    ratio = paced["camera thread"]["max_lateness_ms"] / max(paced["camera process"]["max_lateness_ms"], 1e-3)
+    print(f"worst physics lateness, camera thread / camera process: {ratio:.1f}x")
+    print(json.dumps({"mj_step_us": round(step, 2), **{k: round(v, 3) for k, v in r.items()},
+                      "paced": {k: {kk: round(vv, 2) for kk, vv in v.items()} for k, v in paced.items()}}))
 
 
 if __name__ == "__main__":

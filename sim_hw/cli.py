@@ -47,6 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--xsens-pty", action="store_true",
                    help="also stream the IMU as an Xsens MTi on a pseudo-terminal (its path is in the status reply)")
     p.add_argument("--lidar-rate", type=float, default=DEFAULT_POINT_RATE, help="emulated LiDAR points per second")
+    p.add_argument("--state-rate", type=float, default=EmulatorConfig.state_rate_hz, metavar="HZ",
+                   help="joint-state publish rate")
+    p.add_argument("--imu-rate", type=float, default=EmulatorConfig.imu_rate_hz, metavar="HZ", help="IMU publish rate")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process dies (set by guidewalk-run for its child emulator)")
     return p.parse_args(argv)
@@ -67,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
                          lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
                          depth_camera=args.depth, xsens_pty=args.xsens_pty,
+                         state_rate_hz=args.state_rate, imu_rate_hz=args.imu_rate,
                          endpoint=args.endpoint,
                          prefix=args.prefix, faults=faults)
     try:

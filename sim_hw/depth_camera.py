@@ -29,12 +29,21 @@ qvel, time) into a private MjData + mj_forward (0.09 ms): the MjModel is only re
 it is safe; MuJoCo's bindings drop the GIL inside mjr_render / mj_multiRay; the physics thread
 only copies two small vectors per frame. At 320x180 that kept 28-30 Hz with real-time factor
 1.00. ``maybe_capture`` is the synchronous form (lockstep tools, tests).
+
+The GIL claim does not fully hold on CPU GL (measured, 2 cores): a thread stepping MuJoCo beside a
+thread rendering 320x180 frames saw 163 gaps over 2 ms in 3 s, up to 11 ms each, and creating the
+renderer stalled the emulator's paced physics thread for 250-430 ms at every start (a resync:
+simulated time lost to wall time, in every HIL run). The thread therefore renders in a child process
+by default (``DepthCameraConfig.isolation``): it sends the snapshot down a pipe and waits for the
+frame there, which holds nothing the physics thread needs (``bench/sim_hw.py`` compares the two).
 """
 from __future__ import annotations
 
 import logging
 import math
 import os
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -70,6 +79,7 @@ class DepthCameraConfig:
     geomgroups: tuple[int, ...] = (0,)  # sim_hw.mjcf: 0 = world, 1-2 = robot
     backend: Backend = "auto"  # auto: render, or ray-cast when GL is unavailable
     fallback_resolution: tuple[int, int] = (160, 90)  # ray-cast grid (width, height)
+    isolation: Literal["process", "thread"] = "process"  # where DepthCameraThread renders (see the module doc)
 
     def __post_init__(self) -> None:
         for w, h in ((self.width, self.height), self.fallback_resolution):
@@ -83,6 +93,8 @@ class DepthCameraConfig:
             raise ValueError(f"geomgroups {self.geomgroups} must be MuJoCo groups 0..{mujoco.mjNGROUP - 1}")
         if self.backend not in ("auto", "render", "raycast"):
             raise ValueError(f"backend must be auto, render or raycast, not {self.backend!r}")
+        if self.isolation not in ("process", "thread"):
+            raise ValueError(f"isolation must be process or thread, not {self.isolation!r}")
 
 
 @dataclass(frozen=True)
@@ -251,6 +263,102 @@ class CameraStats:
         return (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
 
 
+class _SnapshotCamera:
+    """An EmulatedDepthCamera that renders snapshots into a private MjData (the MjModel is only read)."""
+
+    def __init__(self, model: mujoco.MjModel, cfg: DepthCameraConfig):
+        self.model, self._camera, self._data = model, EmulatedDepthCamera(model, cfg), mujoco.MjData(model)
+        self.source, self.resolution = self._camera.source, self._camera.resolution
+
+    def capture(self, snap: Snapshot) -> DepthFrame:
+        self._data.qpos[:], self._data.qvel[:], self._data.time = snap.qpos, snap.qvel, snap.t
+        mujoco.mj_forward(self.model, self._data)
+        return self._camera.capture(self._data, snap.stamp_ns)
+
+    def alive(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        self._camera.close()
+
+
+def _render_worker(read_fd: int, write_fd: int) -> None:
+    """Child-process loop (``python -c``, see _RenderProcess): (model, cfg) first, then a snapshot in,
+    (True, frame) or (False, error) out; None or EOF ends it."""
+    from multiprocessing.connection import Connection
+
+    inbox, outbox = Connection(read_fd, writable=False), Connection(write_fd, readable=False)
+    try:
+        camera = _SnapshotCamera(*inbox.recv())
+    except Exception as e:
+        outbox.send((False, f"{type(e).__name__}: {e}"))
+        return
+    outbox.send((True, (camera.source, camera.resolution)))
+    try:
+        while (snap := inbox.recv()) is not None:
+            try:
+                outbox.send((True, camera.capture(snap)))
+            except Exception as e:  # one bad frame: reported, the worker goes on
+                outbox.send((False, f"{type(e).__name__}: {e}"))
+    except EOFError:  # the parent is gone
+        pass
+    finally:
+        camera.close()
+
+
+class _RenderProcess:
+    """_SnapshotCamera in a child process (its own GL context and GIL), same interface.
+
+    A plain ``python -c`` child over two pipes, not multiprocessing's spawn: spawn re-runs the parent's
+    main module, which breaks under any launcher script without a ``__main__`` guard."""
+
+    def __init__(self, model: mujoco.MjModel, cfg: DepthCameraConfig, start_timeout_s: float = 60.0):
+        from multiprocessing.connection import Connection
+
+        self.model = model
+        down_r, down_w = os.pipe()
+        up_r, up_w = os.pipe()
+        code = f"from sim_hw.depth_camera import _render_worker; _render_worker({down_r}, {up_w})"
+        self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(down_r, up_w))
+        os.close(down_r)
+        os.close(up_w)
+        self._send, self._recv = Connection(down_w, readable=False), Connection(up_r, writable=False)
+        try:
+            self._send.send((model, cfg))
+            if not self._recv.poll(start_timeout_s):
+                raise RuntimeError(f"depth render process did not start within {start_timeout_s:.0f} s")
+            ok, info = self._recv.recv()
+            if not ok:
+                raise RuntimeError(f"depth render process failed to start: {info}")
+        except BaseException:
+            self.close()
+            raise
+        self.source, self.resolution = info
+
+    def capture(self, snap: Snapshot) -> DepthFrame:
+        self._send.send(snap)
+        ok, value = self._recv.recv()
+        if not ok:
+            raise RuntimeError(f"depth render process: {value}")
+        return value
+
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def close(self) -> None:
+        try:
+            self._send.send(None)
+        except (OSError, ValueError):
+            pass
+        try:
+            self._proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(2.0)
+        self._send.close()
+        self._recv.close()
+
+
 class DepthCameraThread:
     """Captures at ``rate_hz`` of simulated time on its own thread; the physics thread only gives snapshots.
 
@@ -294,8 +402,7 @@ class DepthCameraThread:
     def _run(self) -> None:
         schedule = _Schedule(self.cfg.rate_hz)
         period = schedule.period
-        camera: EmulatedDepthCamera | None = None
-        data: mujoco.MjData | None = None
+        camera: _SnapshotCamera | _RenderProcess | None = None
         wait = 0.0
         try:
             while not self._stop.wait(wait):
@@ -311,12 +418,10 @@ class DepthCameraThread:
                     if camera is None or camera.model is not model:
                         if camera is not None:
                             camera.close()
-                        camera, data = EmulatedDepthCamera(model, self.cfg), mujoco.MjData(model)
+                        camera = (_RenderProcess if self.cfg.isolation == "process" else _SnapshotCamera)(model, self.cfg)
                         self.stats.source, self.stats.resolution = camera.source, camera.resolution
                     t0 = time.perf_counter()
-                    data.qpos[:], data.qvel[:], data.time = snap.qpos, snap.qvel, snap.t
-                    mujoco.mj_forward(model, data)
-                    frame = camera.capture(data, snap.stamp_ns)
+                    frame = camera.capture(snap)
                     elapsed = time.perf_counter() - t0
                     self._account(elapsed * 1e3)
                     self._publish(frame)
@@ -324,6 +429,9 @@ class DepthCameraThread:
                     wait = elapsed if elapsed > period else max(schedule.next_t - snap.t - elapsed, 0.0)
                 except Exception:  # a bad frame must not end the camera: count, log the first
                     self.stats.errors += 1
+                    if camera is not None and not camera.alive():  # a dead render process: start another
+                        camera.close()
+                        camera = None
                     if self.stats.errors == 1:
                         log.exception("depth camera frame failed; further failures are only counted")
         finally:

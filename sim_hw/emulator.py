@@ -31,6 +31,7 @@ from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
+from sim_hw.depth_camera import DepthCameraConfig
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
@@ -77,6 +78,7 @@ class EmulatorConfig:
     lidar_ports: tuple[int, int] | None = None  # emulated MID-360: (point, IMU) UDP ports on 127.0.0.1
     lidar_point_rate: float = DEFAULT_POINT_RATE  # points/s (native 200k; see sim_hw.lidar)
     depth_camera: bool = False  # render the head depth camera (320x180 at 30 Hz) and publish it on zenoh
+    depth: DepthCameraConfig = field(default_factory=DepthCameraConfig)  # with depth_camera
     xsens_pty: bool = False  # also stream the IMU as an Xsens MTi (MTData2 at 400 Hz) on a pseudo-terminal
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
@@ -200,7 +202,7 @@ class HardwareEmulator:
             from sim_hw.depth_camera import DepthCameraThread, DepthPublisher, snapshot_of
 
             self._depth = DepthCameraThread(self.sim.model, lambda: self._on_physics_thread(
-                lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys))
+                lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys), self.cfg.depth)
             self._depth.start()
         log.info("emulator up: scene %s, %s clock, endpoint %s", self.cfg.scene, self.cfg.clock, self.cfg.endpoint)
 

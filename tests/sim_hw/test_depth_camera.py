@@ -21,7 +21,7 @@ from drivers.robot import DEPTH_HFOV_DEG, ROBOT
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
 from perception.depth import DepthTransform
 from sim_hw.depth_camera import (DepthCameraConfig, DepthCameraThread, DepthFrame, DepthPublisher,
-                                 EmulatedDepthCamera, Snapshot, snapshot_of)
+                                 EmulatedDepthCamera, Snapshot, _RenderProcess, _SnapshotCamera, snapshot_of)
 from sim_hw.mjcf import build_mjcf
 from sim_hw.scenes import Box, Scene
 
@@ -240,6 +240,50 @@ def test_thread_follows_a_scene_swap(wall) -> None:
     finally:
         thread.stop()
     assert thread.stats.errors == 0
+
+
+def test_render_process_gives_the_in_process_frames_and_exits_on_close(wall) -> None:
+    model, data = wall
+    cfg = DepthCameraConfig(width=160, height=90)
+    snap = snapshot_of(data, 123)
+    local = _SnapshotCamera(model, cfg)
+    child = _RenderProcess(model, cfg)
+    try:
+        assert (child.source, child.resolution) == (local.source, local.resolution) == ("render", (160, 90))
+        a, b = local.capture(snap), child.capture(snap)
+        assert b.stamp_ns == 123 and b.sim_time == snap.t
+        np.testing.assert_allclose(b.depth_m, a.depth_m, atol=1e-4)
+        assert child.alive()
+    finally:
+        local.close()
+        child.close()
+    assert not child.alive()
+    with pytest.raises(ValueError, match="isolation"):
+        DepthCameraConfig(isolation="fork")
+
+
+def test_thread_starts_a_new_render_process_when_one_dies(wall) -> None:
+    model, data = wall
+    frames: list[DepthFrame] = []
+    t0 = time.monotonic()
+    thread = DepthCameraThread(model, lambda: snapshot_of(data, time.monotonic_ns())._replace(t=time.monotonic() - t0),
+                               frames.append, DepthCameraConfig(width=160, height=90, isolation="process"))
+    thread.start()
+    try:
+        _wait(lambda: len(frames) >= 2)
+        os.kill(_render_children()[0], 9)
+        n = len(frames)
+        _wait(lambda: len(frames) >= n + 3, timeout=30.0)
+        assert thread.stats.errors >= 1 and len(_render_children()) == 1
+    finally:
+        thread.stop()
+    _wait(lambda: not _render_children())
+
+
+def _render_children() -> list[int]:
+    """PIDs of this process's live depth-render children."""
+    out = subprocess.run(["pgrep", "-P", str(os.getpid()), "-f", "_render_worker"], capture_output=True, text=True)
+    return [int(p) for p in out.stdout.split()]
 
 
 def test_malformed_depth_messages_are_counted_not_raised(link) -> None:
