@@ -24,7 +24,7 @@ from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeCo
                             with_desktop_rig)
 from runtime.control import ControlLoop, Goal
 from runtime.state_machine import NO_POLICY, Mode
-from sim_hw.scenes import SCENE_NAMES
+from sim_hw.scenes import SCENE_NAMES, build_scene
 
 log = logging.getLogger("guidewalk")
 
@@ -197,7 +197,6 @@ class Run:
             extra += ["--lidar-ports", *map(str, extero.ports), "--depth"]
         elif args.odometry == "groundtruth" and policy is not None:
             from runtime.exteroception import GroundTruthExteroception
-            from sim_hw.scenes import build_scene  # sim-only: the emulator's exact terrain
 
             extero = GroundTruthExteroception(build_scene(args.scene, seed=args.seed))
             extra += ["--depth"]
@@ -386,8 +385,6 @@ class Run:
 
     def extero_report(self) -> dict:
         """Odometry against ground truth and the height scan the policy would see against the scene."""
-        from sim_hw.scenes import build_scene  # sim-only scoring
-
         out = {"health": self.extero.health()}
         if not self.extero.provides_pose or self.gt is None:
             return out
@@ -456,8 +453,6 @@ class Run:
                    "exteroception": self.extero_final,
                    "joint_bus": self.bus_report(loop), "emulator": self.emulator_final}
         if self.args.sim and len(traj):
-            from sim_hw.scenes import build_scene  # sim-only: ground-truth scoring against the emulator's scene
-
             scene = build_scene(self.args.scene, seed=self.args.seed)
             if scene.obstacles():
                 summary["min_obstacle_distance_m"] = round(float(scene.distance_to_obstacles(traj[:, 1], traj[:, 2]).min()), 3)

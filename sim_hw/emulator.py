@@ -31,7 +31,7 @@ from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
-from sim_hw.depth_camera import DepthCameraConfig
+from sim_hw.depth_camera import DepthCameraConfig, DepthCameraThread, DepthPublisher, snapshot_of
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
@@ -199,8 +199,6 @@ class HardwareEmulator:
         for t in self._threads:
             t.start()
         if self.cfg.depth_camera:
-            from sim_hw.depth_camera import DepthCameraThread, DepthPublisher, snapshot_of
-
             self._depth = DepthCameraThread(self.sim.model, lambda: self._on_physics_thread(
                 lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys), self.cfg.depth)
             self._depth.start()
