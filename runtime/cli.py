@@ -4,6 +4,7 @@ The control loop runs in its own hard-timed thread; the asyncio loop here runs t
 the live status line, the systemd watchdog, teleop, trajectory logging and the stop conditions
 (goal reached, fall, ``--duration``, Ctrl-C/SIGTERM). Whatever ends the run, the robot is left
 damped and the run folder (summary.json, trajectory.png, jitter.png, flight.mcap) is written.
+With ``--sim --rig lockstep`` all of it runs on the emulator's simulated time (``runtime.lockstep``).
 """
 from __future__ import annotations
 
@@ -14,12 +15,14 @@ import json
 import logging
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from drivers.robot import ROBOT
+from runtime.clock import Clock, ClockStopped, SimClock, WallClock
 from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config,
                             with_desktop_rig)
 from runtime.control import ControlLoop, Goal
@@ -48,11 +51,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--latency-ms", type=float, default=2.0, help="emulator command latency (--sim)")
     p.add_argument("--motor-timeout-ms", type=float, default=None,
                    help="emulated motors damp after this long without a command (--sim; emulator default 100)")
-    p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
-                   help="--sim timing: the robot's watchdogs (default), or the slack a shared desktop needs "
-                        f"(stale inputs after {DESKTOP_RIG['watchdogs']['joint_state']['max_age_ms']:g} ms, overruns of "
-                        f"{DESKTOP_RIG['safety']['overrun_ms']:g} ms {DESKTOP_RIG['safety']['overruns_to_damp']} in a row, "
-                        f"emulated motors time out after {DESKTOP_RIG_MOTOR_TIMEOUT_MS:g} ms)")
+    p.add_argument("--rig", choices=("robot", "desktop", "lockstep"), default="robot",
+                   help="--sim timing: real time with the robot's watchdogs (default); real time with the slack a shared "
+                        f"desktop needs (stale inputs after {DESKTOP_RIG['watchdogs']['joint_state']['max_age_ms']:g} ms, "
+                        f"overruns of {DESKTOP_RIG['safety']['overrun_ms']:g} ms "
+                        f"{DESKTOP_RIG['safety']['overruns_to_damp']} in a row, emulated motors time out after "
+                        f"{DESKTOP_RIG_MOTOR_TIMEOUT_MS:g} ms); or lockstep: the runtime on the emulator's simulated "
+                        "time, one control period per step, the robot's watchdogs, repeatable (zenoh bus and "
+                        "ground-truth odometry only)")
     p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
                    help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
                         "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
@@ -106,14 +112,16 @@ class Run:
         self.args, self.cfg = args, cfg
         self.events: list[dict] = []
         self.trajectory: list[tuple[float, float, float, float]] = []
-        self.t0 = time.monotonic()
+        self.clock: Clock = SimClock() if args.rig == "lockstep" else WallClock()
+        self.lockstep = None  # the lockstep driver (--rig lockstep)
+        self.t0 = self.clock.now()
         self.stop_reason = ""
         self.extero = None
         self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
         self.emulator_final: dict | None = None
 
     def event(self, kind: str, data: dict) -> None:
-        self.events.append({"t": round(time.monotonic() - self.t0, 3), "kind": kind, **data})
+        self.events.append({"t": round(self.clock.now() - self.t0, 3), "kind": kind, **data})
         if getattr(self, "recorder", None) is not None:
             self.recorder.record_event(kind, **data)
         log.info("%s %s", kind, data)
@@ -149,17 +157,23 @@ class Run:
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
         loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
-                           recorder=self.recorder, on_event=self.event)
+                           recorder=self.recorder, on_event=self.event, clock=self.clock)
         self.extero = extero
         self.loop = loop
         teleop = self.start_teleop(loop, keys)
         try:
+            if isinstance(self.clock, SimClock):
+                self.start_lockstep(bus, imu, extero)
             self.preflight(bus, imu, runner, pose_src)
-            loop.start()
-            self.notifier.ready()
-            self.t0 = time.monotonic()  # --duration and the trajectory clock count from arming
-            loop.request("stand", "boot")
-            return await self.supervise(loop, goal)
+            self.clock.attach()  # the supervisor acts on the clock's time too (it paces itself by it)
+            try:
+                loop.start()
+                self.notifier.ready()
+                self.t0 = self.clock.now()  # --duration and the trajectory clock count from arming
+                loop.request("stand", "boot")
+                return await self.supervise(loop, goal)
+            finally:
+                self.clock.detach()
         finally:
             self.notifier.stopping()
             # scored before the shutdown damp: a damped robot sags while the map lags behind it (on a loaded
@@ -169,6 +183,8 @@ class Run:
             loop.request("damp", "shutdown")
             await asyncio.sleep(0.1)
             loop.stop()
+            if self.lockstep is not None:
+                self.lockstep.stop()
             self.recorder.close()
             self.write_run_folder(loop)
             self.notifier.close()
@@ -183,6 +199,8 @@ class Run:
 
         args = self.args
         extra = ["--can-port", "0"] if args.bus == "can" else []
+        if args.rig == "lockstep":
+            extra.append("--lockstep")
         motor_timeout_ms = args.motor_timeout_ms
         if motor_timeout_ms is None and args.rig == "desktop":
             motor_timeout_ms = DESKTOP_RIG_MOTOR_TIMEOUT_MS
@@ -269,7 +287,7 @@ class Run:
                 if loop.policy is None:
                     return False, NO_POLICY
                 budget = req.time_budget_s or self.default_budget(loop, req.x, req.y)
-                loop.set_goal(Goal(req.x, req.y, req.yaw, budget, time.monotonic()))
+                loop.set_goal(Goal(req.x, req.y, req.yaw, budget, self.clock.now()))
                 loop.request("walk", f"teleop goal from {req.client}")
                 return True, "goal set"
             if req.op == "cancel":
@@ -300,6 +318,24 @@ class Run:
         pose = loop.state.pose
         return float(loop.policy.contract.default_time_budget(np.hypot(x - pose[0], y - pose[1])))
 
+    def start_lockstep(self, bus, imu, extero) -> None:
+        """The lockstep driver, waiting for the inputs the control loop reads (``runtime.lockstep``)."""
+        from runtime.lockstep import LockstepDriver
+
+        inputs = {"state": lambda: None if bus.latest() is None else bus.latest().stamp_ns,
+                  "imu": lambda: None if imu.latest() is None else imu.latest()[0],
+                  "gt": lambda: None if self.gt.latest() is None else self.gt.latest()[0]}
+        if extero is not None and extero.depth_source is not None:
+            depth = extero.depth_source
+            inputs["depth"] = lambda: None if depth.latest() is None else depth.latest()[0]
+        self.lockstep = LockstepDriver(self.link, self.clock, self.cfg.period_s, inputs, lambda: bus.last_sent_seq)
+        self.lockstep.start()
+        try:
+            self.lockstep.wait_primed()
+        except RuntimeError as e:
+            raise SystemExit(f"guidewalk-run: {e}") from None
+        self.event("lockstep", {"inputs": sorted(inputs), "dt_ms": self.lockstep.dt_ns / 1e6})
+
     def preflight(self, bus, imu, runner, pose) -> None:
         deadline = time.monotonic() + 5.0
         while (bus.latest() is None or imu.latest() is None) and time.monotonic() < deadline:
@@ -315,7 +351,7 @@ class Run:
 
     async def supervise(self, loop: ControlLoop, goal: tuple[float, float, float] | None) -> int:
         args = self.args
-        stop = asyncio.Event()
+        stop = threading.Event()
         aio = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             aio.add_signal_handler(sig, lambda s=sig: (setattr(self, "stop_reason", s.name), stop.set()))
@@ -323,7 +359,7 @@ class Run:
         stand_since = None
         while not stop.is_set():
             st = loop.state
-            now = time.monotonic()
+            now = self.clock.now()
             # the run folder scores ground truth in --sim, whatever the runtime's pose source; odometry on the robot
             truth = (self.gt or loop.pose_src).latest()
             if truth is not None:
@@ -365,10 +401,11 @@ class Run:
             if args.duration and now - self.t0 >= args.duration:
                 self.stop_reason = "duration"
                 break
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=0.1)
-            except asyncio.TimeoutError:
-                pass
+            try:  # 10 Hz of the runtime's clock (simulated time in lockstep)
+                await asyncio.to_thread(self.clock.sleep_until, now + 0.1, 0.0, stop)
+            except ClockStopped as e:
+                self.stop_reason = f"lockstep clock stopped: {e}"
+                break
         if not args.no_status:
             print()
         self.event("stop", {"reason": self.stop_reason})
@@ -414,7 +451,7 @@ class Run:
         p99 = f"{np.percentile(late, 99):.2f}" if len(late) else "-"
         goal = f"{st.goal_distance:.2f} m" if st.goal_distance is not None else "-"
         x, y, yaw = st.pose
-        return (f"{st.mode:7s} | t {time.monotonic() - self.t0:6.1f} s | pose ({x:5.2f}, {y:5.2f}, {yaw:5.2f}) | "
+        return (f"{st.mode:7s} | t {self.clock.now() - self.t0:6.1f} s | pose ({x:5.2f}, {y:5.2f}, {yaw:5.2f}) | "
                 f"goal {goal} | tick p99 {p99} ms | overruns {s.overruns} | faults {len(st.faults)}")
 
     @staticmethod
@@ -451,7 +488,8 @@ class Run:
                    "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
                    "exteroception": self.extero_final,
-                   "joint_bus": self.bus_report(loop), "emulator": self.emulator_final}
+                   "joint_bus": self.bus_report(loop), "emulator": self.emulator_final,
+                   "lockstep": None if self.lockstep is None else self.lockstep.report()}
         if self.args.sim and len(traj):
             scene = build_scene(self.args.scene, seed=self.args.seed)
             if scene.obstacles():
@@ -505,10 +543,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_config(args.config)
+        if args.rig != "robot" and not args.sim:
+            raise ValueError(f"--rig {args.rig} is for --sim: the robot runs on its own clock and watchdogs")
         if args.rig == "desktop":
-            if not args.sim:
-                raise ValueError("--rig desktop is for --sim: the robot runs with the robot's watchdogs")
             cfg = with_desktop_rig(cfg)
+        if args.rig == "lockstep" and (args.bus != "zenoh" or args.odometry != "groundtruth"):
+            raise ValueError("--rig lockstep runs the zenoh bus and ground-truth odometry only: the CAN motors "
+                             "(socketcand) and the LiDAR chain run on the wall clock")
         parse_goal(args.goal)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")

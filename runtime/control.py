@@ -5,7 +5,8 @@ state, IMU, pose and exteroception; watchdogs; fall check), decide (state machin
 WALK), filter (safety layer), send. Wake, observe, infer and send times are recorded per tick.
 A tick that wakes later than ``overrun_ms`` re-sends the last safe command instead of computing;
 ``overruns_to_damp`` consecutive ones damp the robot. Deadlines advance by whole periods, never by
-"now + period", so there is no drift.
+"now + period", so there is no drift. Time comes from a ``runtime.clock.Clock``: the wall on the
+robot, simulated time in a lockstep rig; what the work costs is measured on the wall either way.
 
 High-rate I/O lives in the drivers' own threads; this thread only reads their latest values.
 """
@@ -22,6 +23,7 @@ import numpy as np
 from drivers.joint_bus import JointBus, JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from policy.contract import pose_command
+from runtime.clock import Clock, WallClock
 from runtime.config import RuntimeConfig
 from runtime.policy_runner import PolicyRunner
 from runtime.safety import SafetyLayer, check_watchdogs
@@ -55,7 +57,7 @@ class Goal:
     y: float
     yaw: float
     budget_s: float
-    t_set: float  # monotonic seconds
+    t_set: float  # the runtime clock's seconds
 
 
 def quat_gravity_yaw(quat: np.ndarray) -> tuple[np.ndarray, float]:
@@ -86,8 +88,9 @@ class ControlLoop:
     def __init__(self, cfg: RuntimeConfig, bus: JointBus, imu: ImuSource, pose: PoseSource | None = None,
                  extero: ExteroSource | None = None, policy: PolicyRunner | None = None,
                  recorder: Any | None = None, robot: RobotDescription = ROBOT,
-                 on_event: Callable[[str, dict], None] | None = None):
+                 on_event: Callable[[str, dict], None] | None = None, clock: Clock | None = None):
         cfg.validate()
+        self.clock = clock or WallClock()
         self.cfg, self.bus, self.imu, self.pose_src, self.extero = cfg, bus, imu, pose, extero
         self.policy, self.recorder, self.robot = policy, recorder, robot
         self.safety = SafetyLayer(cfg.safety, robot)
@@ -123,6 +126,7 @@ class ControlLoop:
             self._goal = goal
 
     def start(self) -> None:
+        self.clock.attach()  # before the thread runs: a simulated clock must not move on without it
         self._thread = threading.Thread(target=self._run, name="control-50Hz", daemon=True)
         self._thread.start()
 
@@ -144,15 +148,14 @@ class ControlLoop:
         self.on_event("realtime", self.rt_report)
         period = self.cfg.period_s
         spin = self.cfg.spin_us * 1e-6
-        deadline = time.monotonic() + period
+        clock = self.clock
+        deadline = clock.now() + period
         try:
             while not self._stop.is_set():
-                now = time.monotonic()
-                if deadline - now > spin:
-                    time.sleep(deadline - now - spin)
-                while time.monotonic() < deadline:
-                    pass
-                wake = time.monotonic()
+                clock.sleep_until(deadline, spin, self._stop)
+                if self._stop.is_set():
+                    break
+                wake = clock.now()
                 lateness = wake - deadline
                 late = lateness * 1e3 > self.cfg.safety.overrun_ms
                 if late:  # woke too late to act on fresh data: hold the last targets
@@ -160,7 +163,7 @@ class ControlLoop:
                 else:
                     self._tick(wake, lateness)
                 deadline += period
-                behind = time.monotonic() - deadline
+                behind = clock.now() - deadline
                 if behind > 0:  # the work ran past the next deadline: an overrun; skip whole periods
                     if not late:
                         self._overrun(behind)
@@ -172,6 +175,8 @@ class ControlLoop:
             self.state.healthy = False
             self.state.faults.append(f"control loop crashed: {type(e).__name__}: {e}")
             self._send_damping("crash")
+        finally:
+            clock.detach()
 
     def _overrun(self, lateness: float) -> None:
         self._consecutive_overruns += 1
@@ -179,7 +184,7 @@ class ControlLoop:
         if self._last_cmd is not None and lateness * 1e3 > self.cfg.safety.overrun_ms:
             self.bus.send(self._last_cmd)  # a late wake: re-send the last targets, compute nothing
         if self._consecutive_overruns >= self.cfg.safety.overruns_to_damp and self.sm.mode != Mode.DAMP:
-            self._fault(f"{self._consecutive_overruns} consecutive overruns", time.monotonic(), None)
+            self._fault(f"{self._consecutive_overruns} consecutive overruns", self.clock.now(), None)
 
     def _fault(self, reason: str, t: float, q: np.ndarray | None) -> None:
         self.sm.request("damp", t, q if q is not None else np.zeros(self.robot.num_joints), reason)
@@ -194,7 +199,8 @@ class ControlLoop:
         self._last_cmd = cmd
 
     def _tick(self, wake: float, lateness: float) -> None:
-        now_ns = time.monotonic_ns()
+        now_ns = self.clock.now_ns()
+        w_wake = time.perf_counter()
         sm = self.sm
         # -- observe
         js = self.bus.latest()
@@ -209,7 +215,7 @@ class ControlLoop:
         if pose is not None:
             _, yaw = quat_gravity_yaw(pose[2])
             self.state.pose = (float(base_pos[0]), float(base_pos[1]), yaw)
-        t_obs = time.monotonic()
+        t_obs = time.perf_counter()
         # -- decide: e-stop first, then watchdogs, falls, requests
         if self._estop.is_set():
             self._estop.clear()
@@ -255,7 +261,7 @@ class ControlLoop:
         policy_targets = None
         if sm.mode == Mode.WALK and self.policy is not None:
             policy_targets = self._policy_targets(js, imu, base_pos, yaw, gravity, wake)
-        t_inf = time.monotonic()
+        t_inf = time.perf_counter()
         c = self.policy.contract if self.policy is not None else None
         cmd = sm.command(wake, q, policy_targets, None if c is None else np.asarray(c.kp),
                          None if c is None else np.asarray(c.kd))
@@ -264,16 +270,16 @@ class ControlLoop:
         # -- send
         self.bus.send(cmd)
         self._last_cmd = cmd
-        t_send = time.monotonic()
-        s2c = None if js is None else (time.monotonic_ns() - js.stamp_ns) / 1e6
-        self.stats.tick(lateness, t_obs - wake, t_inf - t_obs, t_send - t_inf, s2c)
+        t_send = time.perf_counter()
+        s2c = None if js is None else (now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
+        self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c)
         st = self.state
         st.mode, st.reason, st.ticks = sm.mode.value, sm.reason, st.ticks + 1
         if self.recorder is not None:
             self.recorder.record_tick(t=wake, state=sm.mode.value, q=q, targets=cmd.q, kp=cmd.kp,
                                       action=None if self.policy is None else self.policy.last_action,
                                       obs=None if policy_targets is None else self.policy.proprio,
-                                      lateness_ms=lateness * 1e3, observe_ms=(t_obs - wake) * 1e3,
+                                      lateness_ms=lateness * 1e3, observe_ms=(t_obs - w_wake) * 1e3,
                                       infer_ms=(t_inf - t_obs) * 1e3, send_ms=(t_send - t_inf) * 1e3,
                                       pose=st.pose, faults=st.faults[-1:] if st.faults else [])
 

@@ -230,20 +230,21 @@ class EmulatedDepthCamera:
 class DepthPublisher:
     """Publishes frames as wire DEPTH messages stamped with their capture time; drops under congestion."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, scale: float = 0.001):
-        # Below control traffic (joint state, IMU use REAL_TIME) and never blocking the camera thread.
-        self._pub = session.declare_publisher(keys.depth, priority=zenoh.Priority.DATA,
-                                              congestion_control=zenoh.CongestionControl.DROP)
+    def __init__(self, session: zenoh.Session, keys: Keys, scale: float = 0.001,
+                 congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP):
+        # Below control traffic (joint state, IMU use REAL_TIME) and, by default, never blocking the camera
+        # thread (a lockstep emulator blocks instead: it drops nothing)
+        self.publisher = session.declare_publisher(keys.depth, priority=zenoh.Priority.DATA, congestion_control=congestion)
         self._seq = wire.Sequencer()
         self.scale = scale
         self.published = 0
 
     def __call__(self, frame: DepthFrame) -> None:
-        self._pub.put(wire.encode(wire.DepthMsg(frame.depth_m, self.scale), self._seq.next(), frame.stamp_ns))
+        self.publisher.put(wire.encode(wire.DepthMsg(frame.depth_m, self.scale), self._seq.next(), frame.stamp_ns))
         self.published += 1
 
     def close(self) -> None:
-        self._pub.undeclare()
+        self.publisher.undeclare()
 
 
 @dataclass

@@ -8,7 +8,10 @@ with noise and optional latency; ground truth goes on a separate topic that only
 Clocks:
 - realtime: paced to the wall clock (``speed`` 1.0; 0 = as fast as possible, for benchmarks); it
   reports its real-time factor and overruns;
-- lockstep: physics advances only on ``step`` requests, deterministic for a seed.
+- lockstep: physics advances only on ``step`` requests, deterministic for a seed. The head camera
+  then renders on the stepping thread, every frame due in simulated time, and each step's reply
+  carries the stamps of the last sample published per topic, so a lockstep client
+  (``runtime.lockstep``) can wait for exactly what the step produced before it reads its inputs.
 
 Control channel (zenoh queryable, JSON request/reply in the wire envelope): ping, status, reset,
 load_scene, pause, resume, step, set_faults, release_harness, engage_harness.
@@ -31,7 +34,8 @@ from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
-from sim_hw.depth_camera import DepthCameraConfig, DepthCameraThread, DepthPublisher, snapshot_of
+from sim_hw.depth_camera import (DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
+                                 snapshot_of)
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
@@ -136,7 +140,7 @@ class HardwareEmulator:
         self._pending: list[_Pending] = []
         self._pending_lock = threading.Lock()
         self._order = itertools.count()
-        self._outbox: list[tuple[int, int, str, bytes]] = []  # (due_ns, order, key, bytes)
+        self._outbox: list[tuple[int, int, str, int, bytes]] = []  # (due_ns, order, topic, stamp, bytes)
         self._last_cmd_seq_received = 0
         self._applied_seq = 0
         self._applied_stamp = 0
@@ -145,6 +149,9 @@ class HardwareEmulator:
         self._running = threading.Event()
         self._paused = cfg.clock == "lockstep"
         self._seq = {k: wire.Sequencer() for k in ("state", "imu", "gt", "rep")}
+        self._last_stamp: dict[str, int] = {}  # topic -> header stamp of the last sample put on it
+        self._depth: DepthCameraThread | None = None  # realtime: the camera's own thread
+        self._stepped_camera: tuple[EmulatedDepthCamera | None, DepthPublisher] | None = None  # lockstep
         self._cmd_decoder = wire.Decoder("emulator joint commands", wire.MsgType.JOINT_CMD)
         self._ctl_decoder = wire.Decoder("emulator control", wire.MsgType.CONTROL_REQ)
         self._session: zenoh.Session | None = None
@@ -183,9 +190,14 @@ class HardwareEmulator:
     def start(self) -> None:
         self._session = open_session(listen=[self.cfg.endpoint])
         s = self._session
-        self._pub = {"state": realtime_publisher(s, self.keys.joint_state),
-                     "imu": realtime_publisher(s, self.keys.imu),
-                     "gt": s.declare_publisher(self.keys.ground_truth)}
+        if self.cfg.clock == "realtime":  # late is lost: drop under congestion, as the robot's buses do
+            self._pub = {"state": realtime_publisher(s, self.keys.joint_state),
+                         "imu": realtime_publisher(s, self.keys.imu),
+                         "gt": s.declare_publisher(self.keys.ground_truth)}
+        else:  # nothing runs on the wall: block rather than drop, so a run repeats exactly
+            self._pub = {k: s.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+                         for k, key in (("state", self.keys.joint_state), ("imu", self.keys.imu),
+                                        ("gt", self.keys.ground_truth))}
         self._keymap = {"state": self.keys.joint_state, "imu": self.keys.imu, "gt": self.keys.ground_truth}
         self._sub = s.declare_subscriber(self.keys.joint_cmd, self._on_command)
         self._queryable = s.declare_queryable(self.keys.sim_control, zenoh.handlers.FifoChannel(64))
@@ -193,23 +205,30 @@ class HardwareEmulator:
             self.can_server.start()
             log.info("CAN motors served as socketcand on 127.0.0.1:%d", self.can_server.port)
         self._running.set()
-        self._depth = None
+        if self.cfg.depth_camera and self.cfg.clock == "lockstep":  # rendered per due frame inside step requests
+            self._stepped_camera = (None, DepthPublisher(s, self.keys, congestion=zenoh.CongestionControl.BLOCK))
         self._threads = [threading.Thread(target=self._physics_loop, name="emulator-physics", daemon=True),
                          threading.Thread(target=self._control_loop, name="emulator-control", daemon=True)]
         for t in self._threads:
             t.start()
-        if self.cfg.depth_camera:
+        if self.cfg.depth_camera and self.cfg.clock == "realtime":
             self._depth = DepthCameraThread(self.sim.model, lambda: self._on_physics_thread(
                 lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys), self.cfg.depth)
             self._depth.start()
         log.info("emulator up: scene %s, %s clock, endpoint %s", self.cfg.scene, self.cfg.clock, self.cfg.endpoint)
 
     def stop(self) -> None:
-        if getattr(self, "_depth", None) is not None:
+        if self._depth is not None:
             self._depth.stop()  # first: a pending snapshot needs the physics loop
         self._running.clear()
         for t in self._threads:
             t.join(timeout=2.0)
+        if self._stepped_camera is not None:
+            camera, publisher = self._stepped_camera
+            if camera is not None:
+                camera.close()
+            publisher.close()
+            self._stepped_camera = None
         if self.can_server is not None:
             self.can_server.stop()
         if self.xsens is not None:
@@ -289,7 +308,22 @@ class HardwareEmulator:
         if k % self._every["gt"] == 0:
             pos, quat, lin, ang = self.sim.ground_truth()
             self._emit("gt", wire.GroundTruthMsg(self.sim.time, pos, quat, lin, ang), now)
+        if self._stepped_camera is not None:
+            self._stepped_depth_frame()
         self._flush_outbox(self.now_ns())
+
+    def _stepped_depth_frame(self) -> None:
+        """Lockstep: the frame due at this simulated instant, rendered here (the step waits for it)."""
+        camera, publisher = self._stepped_camera
+        if camera is None or camera.model is not self.sim.model:  # first frame, or a new scene
+            if camera is not None:
+                camera.close()
+            camera = EmulatedDepthCamera(self.sim.model, self.cfg.depth)
+            self._stepped_camera = (camera, publisher)
+        frame = camera.maybe_capture(self.sim.data, self.sim.time, self.now_ns())
+        if frame is not None:
+            publisher(frame)
+            self._last_stamp["depth"] = frame.stamp_ns
 
     def _lidar_step(self, k: int) -> None:
         """Points due this tick, and the sensor's own IMU at 200 Hz (the body's rates in the LiDAR frame)."""
@@ -308,20 +342,21 @@ class HardwareEmulator:
         data = wire.encode(msg, self._seq[kind].next(), stamp)
         lat = self.faults.sensor_latency_ms
         if lat > 0:
-            heapq.heappush(self._outbox, (now + int(lat * 1e6), next(self._order), kind, data))
+            heapq.heappush(self._outbox, (now + int(lat * 1e6), next(self._order), kind, stamp, data))
         else:
-            self._put(kind, data)
+            self._put(kind, stamp, data)
 
     def _flush_outbox(self, now: int) -> None:
         while self._outbox and self._outbox[0][0] <= now:
-            _, _, kind, data = heapq.heappop(self._outbox)
-            self._put(kind, data)
+            _, _, kind, stamp, data = heapq.heappop(self._outbox)
+            self._put(kind, stamp, data)
 
-    def _put(self, kind: str, data: bytes) -> None:
+    def _put(self, kind: str, stamp: int, data: bytes) -> None:
         t0 = time.perf_counter_ns()
         self._pub[kind].put(data)
         self.stats.publish_ns += time.perf_counter_ns() - t0
         self.stats.counters["published"] += 1
+        self._last_stamp[kind] = stamp
 
     def _physics_loop(self) -> None:
         dt_ns = int(self.cfg.dt * 1e9)
@@ -411,12 +446,12 @@ class HardwareEmulator:
         if op == "ping":
             return {"sim_time": self.sim.time}
         if op == "status":
-            out = {"sim_time": self.sim.time, "clock": self.cfg.clock, "scene": self.sim.scene.name,
+            out = {"sim_time": self.sim.time, "clock": self.cfg.clock, "dt": self.cfg.dt, "scene": self.sim.scene.name,
                    "rtf": round(self.stats.rtf, 3), "max_lateness_ms": round(self.stats.max_lateness_ms, 2),
                    "paused": self._paused, "harness": self.sim.harness.engaged,
                    "damping": self.sim.drives.damping, "counters": dict(self.stats.counters),
                    "bad_commands": dict(self._cmd_decoder.rejected), "faults": asdict(self.faults),
-                   "fallen": self.sim.fallen(),
+                   "fallen": self.sim.fallen(), "subscribed": self._subscribed(),
                    "can_port": None if self.can_server is None else self.can_server.port,
                    "xsens_device": None if self.xsens is None else self.xsens.device}
             if req.get("qpos"):
@@ -463,6 +498,13 @@ class HardwareEmulator:
             return self._can_fault(op, req)
         raise ValueError(f"unknown op {op!r}")
 
+    def _subscribed(self) -> list[str]:
+        """The sensor topics some subscriber listens to now (a lockstep client waits for its own)."""
+        pubs = dict(self._pub) if self._session is not None else {}
+        if self._stepped_camera is not None:
+            pubs["depth"] = self._stepped_camera[1].publisher
+        return sorted(k for k, p in pubs.items() if p.matching_status.matching)
+
     def _can_fault(self, op: str, req: dict[str, Any]) -> dict[str, Any]:
         """Fault injection on the emulated CAN motors (a motor error code, a silent motor, a bus-off bus)."""
         if self.can_bank is None:
@@ -498,11 +540,12 @@ class HardwareEmulator:
                     raise ValueError(f"command seq {wait_seq} never arrived")
                 time.sleep(0.0002)
 
-        def run() -> float:
+        def run() -> tuple[float, dict[str, int]]:
             for _ in range(n):
                 self._tick()
-            return self.sim.time
-        return {"sim_time": self._on_physics_thread(run)}
+            return self.sim.time, dict(self._last_stamp)
+        sim_time, stamps = self._on_physics_thread(run)
+        return {"sim_time": sim_time, "stamps": stamps}
 
     def _reset(self, seed: int, harness: bool) -> None:
         self.sim.reset(seed, harness)
@@ -513,7 +556,8 @@ class HardwareEmulator:
         with self._pending_lock:
             self._pending.clear()
         self._outbox.clear()
+        self._last_stamp.clear()
         self._applied_seq = self._applied_stamp = self._applied_at = 0
         self._step_count = 0
-        if getattr(self, "_depth", None) is not None:
+        if self._depth is not None:
             self._depth.set_model(self.sim.model)
