@@ -328,12 +328,12 @@ class Run:
         if extero is not None and extero.depth_source is not None:
             depth = extero.depth_source
             inputs["depth"] = lambda: None if depth.latest() is None else depth.latest()[0]
-        self.lockstep = LockstepDriver(self.link, self.clock, self.cfg.period_s, inputs, lambda: bus.last_sent_seq)
-        self.lockstep.start()
         try:
+            self.lockstep = LockstepDriver(self.link, self.clock, self.cfg.period_s, inputs, lambda: bus.last_sent_seq)
+            self.lockstep.start()
             self.lockstep.wait_primed()
-        except RuntimeError as e:
-            raise SystemExit(f"guidewalk-run: {e}") from None
+        except (TimeoutError, RuntimeError, ValueError) as e:
+            raise SystemExit(f"guidewalk-run: lockstep: {e}") from None
         self.event("lockstep", {"inputs": sorted(inputs), "dt_ms": self.lockstep.dt_ns / 1e6})
 
     def preflight(self, bus, imu, runner, pose) -> None:
@@ -371,7 +371,11 @@ class Run:
                 if not harness_released and self.link is None:
                     harness_released = True  # the robot has no emulator harness
                 if not harness_released and now - stand_since > 0.5:
-                    self.link.control("release_harness")
+                    try:
+                        self.link.control("release_harness")
+                    except (TimeoutError, RuntimeError) as e:  # the emulator is gone or refuses: end the run
+                        self.stop_reason = f"emulator: {e}"
+                        break
                     harness_released = True
                     self.event("harness", {"released": True})
                 if goal and not walk_requested and harness_released and now - stand_since > 1.5:

@@ -175,6 +175,7 @@ class ControlLoop:
             self.state.healthy = False
             self.state.faults.append(f"control loop crashed: {type(e).__name__}: {e}")
             self._send_damping("crash")
+            self.state.mode, self.state.reason = Mode.DAMP.value, "control loop crashed"
         finally:
             clock.detach()
 

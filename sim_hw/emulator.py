@@ -338,7 +338,7 @@ class HardwareEmulator:
             self.lidar.emit_imu(sim.time, gyro, acc)
 
     def _emit(self, kind: str, msg: wire.Message, now: int) -> None:
-        stamp = time.monotonic_ns() if self.cfg.clock == "realtime" else now
+        stamp = self.now_ns()  # the measurement's instant (after the step), on the emulator's clock
         data = wire.encode(msg, self._seq[kind].next(), stamp)
         lat = self.faults.sensor_latency_ms
         if lat > 0:

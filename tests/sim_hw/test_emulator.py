@@ -120,6 +120,38 @@ def test_lockstep_runs_are_bit_for_bit_repeatable(emulator_factory, client_facto
     assert np.abs(finals[0][7 + 12] - R.default_q[12]) > 0.01  # the arm really moved
 
 
+def test_lockstep_steps_report_their_last_samples_and_render_every_due_depth_frame(emulator_factory, client_factory,
+                                                                                    wait_for):
+    from drivers.depth_source import ZenohDepthSource
+    from drivers.zenoh_bus import ZenohImu
+
+    emu = emulator_factory(clock="lockstep", depth_camera=True)
+    session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
+    bus, imu, depth = ZenohJointBus(session, keys), ZenohImu(session, keys), ZenohDepthSource(session, keys)
+    frames: list[int] = []
+    counter = session.declare_subscriber(keys.depth, lambda sample: frames.append(1))
+    for part in (bus, imu, depth):
+        part.start()
+    wait_for(lambda: {"state", "imu", "depth"} <= set(request(session, keys.sim_control, {"op": "status"})["subscribed"]),
+             10.0, "the emulator to see the subscribers")
+    status = request(session, keys.sim_control, {"op": "status"})
+    assert status["dt"] == 0.001 and status["sim_time"] == 0.0
+    for n in range(1, 11):
+        rep = request(session, keys.sim_control, {"op": "step", "n": 100}, timeout_s=30.0)
+        assert rep["ok"], rep
+        # the step's last samples are stamped at its end (500 Hz state and IMU, 100 Hz ground truth)
+        assert rep["stamps"]["state"] == rep["stamps"]["imu"] == rep["stamps"]["gt"] == n * 100_000_000
+        wait_for(lambda: bus.latest() is not None and bus.latest().stamp_ns == rep["stamps"]["state"], 5.0, "state")
+        wait_for(lambda: imu.latest() is not None and imu.latest()[0] == rep["stamps"]["imu"], 5.0, "imu")
+        wait_for(lambda: depth.latest() is not None and depth.latest()[0] == rep["stamps"]["depth"], 5.0, "depth")
+    # 1 s of simulated time at 30 Hz, however long the frames took on the wall: frames at 1, 34.3, ... 967.7 ms
+    assert len(frames) == 30 and rep["stamps"]["depth"] == pytest.approx(1e6 * (1 + 29 * 1000 / 30), abs=1e6)
+    assert depth.latest()[1].shape == (18, 32)
+    counter.undeclare()
+    for part in (bus, imu, depth):
+        part.stop()
+
+
 def test_silent_client_makes_the_motors_damp(emulator_factory, client_factory):
     emu = emulator_factory(motor_timeout_ms=50.0)
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)

@@ -1,0 +1,111 @@
+"""The lockstep rig: the runtime on the emulator's simulated time (runtime.clock, runtime.lockstep)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from drivers.zenoh_link import free_port, loopback_endpoint
+from runtime.clock import ClockStopped, SimClock
+
+
+def _sleeper(clock: SimClock, deadline: float, stop: threading.Event, woke: list) -> threading.Thread:
+    def run() -> None:
+        try:
+            clock.sleep_until(deadline, 0.0, stop)
+            woke.append(clock.now())
+        except ClockStopped as e:
+            woke.append(e)
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_sim_clock_wakes_sleepers_only_when_advanced_and_reports_idle_participants():
+    clock, stop = SimClock(), threading.Event()
+    assert clock.wait_idle(0.05) is None  # nobody attached: nothing to step for
+    clock.attach()
+    clock.attach()
+    woke: list = []
+    a = _sleeper(clock, 0.02, stop, woke)
+    assert clock.wait_idle(0.2) is None  # one of two participants still works: time must not move
+    b = _sleeper(clock, 0.1, stop, woke)
+    assert clock.wait_idle(2.0) == 20_000_000  # both asleep: the earliest deadline
+    clock.advance_to(10_000_000)
+    a.join(0.2)
+    assert a.is_alive() and woke == []  # 10 ms < 20 ms
+    clock.advance_to(20_000_000)
+    a.join(2.0)
+    assert woke == [0.02]
+    clock.detach()  # a's thread is done with the clock
+    assert clock.wait_idle(2.0) == 100_000_000
+    clock.fail("driver gone")
+    b.join(2.0)
+    assert isinstance(woke[1], ClockStopped) and "driver gone" in str(woke[1])
+
+
+def _lockstep_run(out, *args: str) -> dict:
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--seed", "0",
+                           "--teleop-endpoint", loopback_endpoint(free_port()), "--out", str(out), "--no-status", *args],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode in (0, 1) and (out / "summary.json").exists(), proc.stderr[-2000:]
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_lockstep_stand_runs_on_simulated_time_with_every_sample(tmp_path):
+    s = _lockstep_run(tmp_path / "run", "--scene", "flat", "--stand-only", "--duration", "3")
+    ls = s["lockstep"]
+    assert s["stop_reason"] == "duration" and s["final_state"] == "DAMP" and not s["fell"]
+    assert ls["error"] is None and ls["late_arrivals"] == {}  # blocking publishers: nothing lost, nothing waited for
+    assert 3.0 <= ls["sim_s"] <= 3.3 and ls["periods"] >= 150  # one step per 20 ms control period
+    assert s["overruns"] == 0 and s["lateness_ms"]["max"] <= 0.01  # ticks wake at their deadline, exactly
+    # the freshest joint state is at most one 500 Hz period old in simulated time, plus the tick's work
+    assert s["sensor_to_command_ms"]["p50"] < 5.0
+    assert s["emulator"]["counters"]["cmd_applied"] >= 140
+
+
+def test_shipped_student_walks_to_the_flat_goal_in_lockstep_and_repeats_exactly(tmp_path):
+    """The main job through the whole runtime (zenoh bus, depth camera, 1 kHz PD, 2 ms command latency)
+    on simulated time: arrives without falling, and the same seed gives the same run."""
+    runs = [_lockstep_run(tmp_path / f"run{i}", "--scene", "flat", "--goal", "5,0,0", "--duration", "30")
+            for i in range(2)]
+    for s in runs:
+        assert s["goal_reached"] and not s["fell"] and s["stop_reason"] == "goal reached", s["faults"]
+        assert s["lockstep"]["late_arrivals"] == {} and s["overruns"] == 0
+        assert 4.5 <= s["path_length_m"] <= 6.0
+    assert runs[0]["time_to_goal_s"] == pytest.approx(runs[1]["time_to_goal_s"], abs=1e-9)
+    assert runs[0]["path_length_m"] == runs[1]["path_length_m"]
+
+
+def test_lockstep_refuses_the_wall_clock_parts():
+    for extra in (["--bus", "can"], ["--odometry", "lidar"]):
+        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", *extra],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and "--rig lockstep runs the zenoh bus and ground-truth odometry only" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--rig", "lockstep"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "--rig lockstep is for --sim" in proc.stderr
+
+
+def test_a_dead_lockstep_emulator_stops_the_run_damped_with_the_reason(tmp_path, wait_for):
+    """Simulated time that stops must not hang the runtime: the clock fails, the loop damps, the run ends."""
+    endpoint, out = loopback_endpoint(free_port()), tmp_path / "run"
+    emulator = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--lockstep", "--scene", "flat", "--harness",
+                                 "--endpoint", endpoint, "--prefix", "dead", "--quiet"])
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--connect", endpoint,
+                                "--prefix", "dead", "--stand-only", "--teleop-endpoint", loopback_endpoint(free_port()),
+                                "--out", str(out), "--no-status"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        wait_for(lambda: (out / "flight.mcap").exists() or run.poll() is not None, 60.0, "the runtime to start")
+        time.sleep(8.0)  # standing in the harness by now (simulated time runs at 0.3-1x the wall here)
+        emulator.kill()
+        stdout, stderr = run.communicate(timeout=60)
+    finally:
+        emulator.kill()
+    s = json.loads((out / "summary.json").read_text())
+    assert "lockstep" in s["stop_reason"] or "control loop" in s["stop_reason"], (s["stop_reason"], stderr[-1500:])
+    assert s["final_state"] == "DAMP" and s["lockstep"]["error"]
