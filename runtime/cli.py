@@ -27,7 +27,7 @@ from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeCo
                             with_desktop_rig)
 from runtime.control import ControlLoop, Goal
 from runtime.state_machine import NO_POLICY, Mode
-from sim_hw.scenes import SCENE_NAMES, build_scene
+from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 
 log = logging.getLogger("guidewalk")
 
@@ -40,6 +40,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--connect", metavar="ENDPOINT", help="use a running emulator (tcp/127.0.0.1:PORT) instead of a child")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
     p.add_argument("--scene", default="course", choices=SCENE_NAMES, help="emulator scene (--sim)")
+    p.add_argument("--scene-params", default=None, metavar="JSON",
+                   help='the scene builder\'s parameters (--sim), e.g. \'{"offset": 0.2, "yaw_deg": 15}\' for detour')
     p.add_argument("--goal", metavar="X,Y,YAW", help="walk to this goal once standing (odometry frame)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")
@@ -216,7 +218,7 @@ class Run:
         elif args.odometry == "groundtruth" and policy is not None:
             from runtime.exteroception import GroundTruthExteroception
 
-            extero = GroundTruthExteroception(build_scene(args.scene, seed=args.seed))
+            extero = GroundTruthExteroception(self.scene())
             extra += ["--depth"]
         elif args.odometry == "lidar":
             from runtime.exteroception import RemoteExteroception
@@ -225,6 +227,8 @@ class Run:
             self.perception = start_perception_service(args.prefix)
             extero = RemoteExteroception(self.perception.session, self.perception.keys)
             extra += ["--lidar-ports", *map(str, self.perception.ports), "--depth"]
+        if args.scene_params:
+            extra += ["--scene-params", args.scene_params]
         link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra)
         self.link = link
         bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
@@ -239,6 +243,10 @@ class Run:
         pose_src = extero if extero is not None and extero.provides_pose else gt
         self.closers = [link.close] + ([self.perception.close] if self.perception is not None else [])
         return bus, imu, extero, pose_src, parts, link.keys
+
+    def scene(self):
+        """The emulator's scene, as this run asked for it (ground-truth height scan, scoring, the plot)."""
+        return build_scene(self.args.scene, seed=self.args.seed, **parse_scene_params(self.args.scene_params))
 
     def open_robot(self):
         """The robot's drivers from the config's ``io`` section (no emulator, no ground truth)."""
@@ -440,7 +448,7 @@ class Run:
                 from perception.height_scan import HeightScanGrid
 
                 grid = HeightScanGrid()
-                scene = build_scene(self.args.scene, seed=self.args.seed)
+                scene = self.scene()
                 true_h = grid.sample(scene.height_at, truth[1][None], np.array([yaw]))[0]
                 enc_true = grid.encode(np.array([truth[1][2]]), true_h[None])[0]
                 out["height_scan_rmse_m"] = round(float(np.sqrt(np.mean((scan[1] - enc_true) ** 2))) / grid.scale, 4)
@@ -495,7 +503,7 @@ class Run:
                    "joint_bus": self.bus_report(loop), "emulator": self.emulator_final,
                    "lockstep": None if self.lockstep is None else self.lockstep.report()}
         if self.args.sim and len(traj):
-            scene = build_scene(self.args.scene, seed=self.args.seed)
+            scene = self.scene()
             if scene.obstacles():
                 summary["min_obstacle_distance_m"] = round(float(scene.distance_to_obstacles(traj[:, 1], traj[:, 2]).min()), 3)
             plot_trajectory(scene, traj, out / "trajectory.png", parse_goal(self.args.goal))
@@ -555,6 +563,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--rig lockstep runs the zenoh bus and ground-truth odometry only: the CAN motors "
                              "(socketcand) and the LiDAR chain run on the wall clock")
         parse_goal(args.goal)
+        try:
+            build_scene(args.scene, seed=args.seed, **parse_scene_params(args.scene_params))
+        except TypeError as e:  # a parameter of the wrong type
+            raise ValueError(f"--scene-params: {e}") from None
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
     except ValueError as e:

@@ -12,12 +12,14 @@ import time
 from drivers.zenoh_link import DEFAULT_SIM_PORT, loopback_endpoint
 from sim_hw.emulator import EmulatorConfig, Faults, HardwareEmulator
 from sim_hw.lidar import DEFAULT_POINT_RATE
-from sim_hw.scenes import SCENE_NAMES
+from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="guidewalk-sim-hw", description=__doc__)
     p.add_argument("--scene", default="course", choices=SCENE_NAMES)
+    p.add_argument("--scene-params", default=None, metavar="JSON",
+                   help='the scene builder\'s parameters, e.g. \'{"offset": 0.2, "yaw_deg": 15}\' for detour')
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--realtime", dest="clock", action="store_const", const="realtime", default="realtime",
                        help="pace physics to the wall clock (default)")
@@ -66,7 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     faults = Faults(args.latency_ms, args.jitter_ms, args.sensor_latency_ms, args.loss, args.reorder)
-    cfg = EmulatorConfig(scene=args.scene, seed=args.seed, clock=args.clock, speed=args.speed,
+    try:
+        scene_params = parse_scene_params(args.scene_params)
+        build_scene(args.scene, seed=args.seed, **scene_params)
+    except (ValueError, TypeError) as e:
+        print(f"guidewalk-sim-hw: {e}", file=sys.stderr)
+        return 2
+    cfg = EmulatorConfig(scene=args.scene, scene_params=scene_params, seed=args.seed, clock=args.clock, speed=args.speed,
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
                          lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
                          depth_camera=args.depth, xsens_pty=args.xsens_pty,
@@ -81,9 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.snapshot:
         from sim_hw.physics import EmulatedRobot
         from sim_hw.render import snapshot
-        from sim_hw.scenes import build_scene
 
-        sim = EmulatedRobot(build_scene(args.scene, seed=args.seed))
+        sim = EmulatedRobot(build_scene(args.scene, seed=args.seed, **scene_params))
         print(snapshot(sim.model, sim.data, args.snapshot))
         return 0
     emu = HardwareEmulator(cfg)

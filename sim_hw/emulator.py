@@ -69,6 +69,7 @@ class Faults:
 @dataclass
 class EmulatorConfig:
     scene: str = "course"
+    scene_params: dict[str, Any] = field(default_factory=dict)  # builder parameters (sim_hw.scenes)
     seed: int = 0
     clock: Clock = "realtime"
     speed: float = 1.0  # realtime pacing factor; 0 = unpaced
@@ -132,7 +133,7 @@ class HardwareEmulator:
         self.cfg = cfg
         self.robot = robot
         self.keys = Keys(cfg.prefix)
-        self.sim = EmulatedRobot(build_scene(cfg.scene, seed=cfg.seed), robot, cfg.dt, cfg.seed,
+        self.sim = EmulatedRobot(build_scene(cfg.scene, seed=cfg.seed, **cfg.scene_params), robot, cfg.dt, cfg.seed,
                                  cfg.motor_timeout_ms / 1000.0, harness=cfg.harness)
         self.faults = cfg.faults
         self.stats = _Stats()

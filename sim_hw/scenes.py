@@ -12,6 +12,7 @@ sequence in radians; the MJCF carries it as a quaternion so no <compiler angle=.
 from __future__ import annotations
 
 import inspect
+import json
 import math
 import re
 from dataclasses import dataclass, replace
@@ -674,6 +675,20 @@ _BUILDERS: dict[str, Callable[..., dict]] = {
     "course": _course,
 }
 SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def parse_scene_params(text: str | None) -> dict:
+    """``--scene-params``: a JSON object of builder parameters (``{"offset": 0.2}``); ValueError names the fault.
+    build_scene then checks the names and the builder the values."""
+    if not text:
+        return {}
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--scene-params must be a JSON object: {e}") from None
+    if not isinstance(params, dict) or "seed" in params:
+        raise ValueError("--scene-params must be a JSON object of builder parameters (the seed is --seed)")
+    return params
 
 
 def build_scene(name: str, seed: int = 0, **params) -> Scene:

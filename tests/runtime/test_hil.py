@@ -49,6 +49,11 @@ def test_bad_config_is_rejected(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--rig", "desktop"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--rig desktop is for --sim" in proc.stderr
+    for params, why in (('{"ofset": 0.2}', "has no parameter(s) ['ofset']"), ("[0.2]", "must be a JSON object"),
+                        ('{"offset": "left"}', "must be finite numbers"), ('{"offset": 2.0}', "must cross the line")):
+        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "detour", "--scene-params", params],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and why in proc.stderr, (params, proc.stderr[-500:])
 
 
 def _runtime_output(run: subprocess.Popen, out) -> str:

@@ -152,6 +152,15 @@ def test_lockstep_steps_report_their_last_samples_and_render_every_due_depth_fra
         part.stop()
 
 
+def test_scene_params_lay_out_the_emulated_scene(emulator_factory, client_factory):
+    emu = emulator_factory(clock="lockstep", scene="detour", scene_params={"offset": 0.3, "yaw_deg": 20.0})
+    assert emu.sim.scene.params["offset"] == 0.3 and emu.sim.scene.params["yaw_deg"] == 20.0
+    wall = next(b for b in emu.sim.scene.boxes if b.name == "detour_wall")
+    assert wall.center[1] == 0.3 and wall.euler[2] == pytest.approx(np.radians(20.0))
+    with pytest.raises(ValueError, match="no parameter"):
+        emulator_factory(scene="detour", scene_params={"width": 1.0})
+
+
 def test_silent_client_makes_the_motors_damp(emulator_factory, client_factory):
     emu = emulator_factory(motor_timeout_ms=50.0)
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
