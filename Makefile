@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 sim: setup
-	$(VENV)/bin/guidewalk-run --sim --rig desktop --scene course --goal 5.5,0,0 --duration 45 --out runs/sim
+	$(VENV)/bin/guidewalk-run --sim --rig lockstep --scene course --goal 5.5,0,0 --duration 45 --out runs/sim
 
 test: setup
 	$(PY) -m pytest

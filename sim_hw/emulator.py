@@ -152,7 +152,7 @@ class HardwareEmulator:
         self._seq = {k: wire.Sequencer() for k in ("state", "imu", "gt", "rep")}
         self._last_stamp: dict[str, int] = {}  # topic -> header stamp of the last sample put on it
         self._depth: DepthCameraThread | None = None  # realtime: the camera's own thread
-        self._stepped_camera: tuple[EmulatedDepthCamera | None, DepthPublisher] | None = None  # lockstep
+        self._stepped_camera: tuple[EmulatedDepthCamera, DepthPublisher] | None = None  # lockstep
         self._cmd_decoder = wire.Decoder("emulator joint commands", wire.MsgType.JOINT_CMD)
         self._ctl_decoder = wire.Decoder("emulator control", wire.MsgType.CONTROL_REQ)
         self._session: zenoh.Session | None = None
@@ -206,12 +206,15 @@ class HardwareEmulator:
             self.can_server.start()
             log.info("CAN motors served as socketcand on 127.0.0.1:%d", self.can_server.port)
         self._running.set()
-        if self.cfg.depth_camera and self.cfg.clock == "lockstep":  # rendered per due frame inside step requests
-            self._stepped_camera = (None, DepthPublisher(s, self.keys, congestion=zenoh.CongestionControl.BLOCK))
         self._threads = [threading.Thread(target=self._physics_loop, name="emulator-physics", daemon=True),
                          threading.Thread(target=self._control_loop, name="emulator-control", daemon=True)]
         for t in self._threads:
             t.start()
+        if self.cfg.depth_camera and self.cfg.clock == "lockstep":  # rendered per due frame inside step requests
+            publisher = DepthPublisher(s, self.keys, congestion=zenoh.CongestionControl.BLOCK)
+            # made on the physics thread, which renders with it (a GL context belongs to its thread)
+            self._stepped_camera = (self._on_physics_thread(lambda: EmulatedDepthCamera(self.sim.model, self.cfg.depth)),
+                                    publisher)
         if self.cfg.depth_camera and self.cfg.clock == "realtime":
             self._depth = DepthCameraThread(self.sim.model, lambda: self._on_physics_thread(
                 lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys), self.cfg.depth)
@@ -226,8 +229,7 @@ class HardwareEmulator:
             t.join(timeout=2.0)
         if self._stepped_camera is not None:
             camera, publisher = self._stepped_camera
-            if camera is not None:
-                camera.close()
+            camera.close()
             publisher.close()
             self._stepped_camera = None
         if self.can_server is not None:
@@ -254,7 +256,12 @@ class HardwareEmulator:
             return
         header, msg = out
         self.stats.counters["cmd_received"] += 1
-        self._last_cmd_seq_received = max(self._last_cmd_seq_received, header.seq)
+        try:
+            self._schedule_command(header, msg)
+        finally:  # only now: a lockstep step waiting for this seq must find the command already queued
+            self._last_cmd_seq_received = max(self._last_cmd_seq_received, header.seq)
+
+    def _schedule_command(self, header: wire.Header, msg: wire.JointCmdMsg) -> None:
         f = self.faults
         if f.cmd_loss and self._rng.random() < f.cmd_loss:
             self.stats.counters["cmd_lost"] += 1
@@ -316,12 +323,17 @@ class HardwareEmulator:
     def _stepped_depth_frame(self) -> None:
         """Lockstep: the frame due at this simulated instant, rendered here (the step waits for it)."""
         camera, publisher = self._stepped_camera
-        if camera is None or camera.model is not self.sim.model:  # first frame, or a new scene
-            if camera is not None:
+        try:
+            if camera.model is not self.sim.model:  # load_scene swapped the model
                 camera.close()
-            camera = EmulatedDepthCamera(self.sim.model, self.cfg.depth)
-            self._stepped_camera = (camera, publisher)
-        frame = camera.maybe_capture(self.sim.data, self.sim.time, self.now_ns())
+                camera = EmulatedDepthCamera(self.sim.model, self.cfg.depth)
+                self._stepped_camera = (camera, publisher)
+            frame = camera.maybe_capture(self.sim.data, self.sim.time, self.now_ns())
+        except Exception:  # a bad frame must not stop the physics: counted, the first one logged
+            self.stats.counters["depth_errors"] = self.stats.counters.get("depth_errors", 0) + 1
+            if self.stats.counters["depth_errors"] == 1:
+                log.exception("lockstep depth frame failed; further failures are only counted")
+            return
         if frame is not None:
             publisher(frame)
             self._last_stamp["depth"] = frame.stamp_ns
