@@ -32,6 +32,7 @@ from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 log = logging.getLogger("guidewalk")
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policy" / "weights" / "student.pt"
+_SUPERVISOR_PERIOD_S = 0.1
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -365,6 +366,7 @@ class Run:
             aio.add_signal_handler(sig, lambda s=sig: (setattr(self, "stop_reason", s.name), stop.set()))
         harness_released = walk_requested = False
         stand_since = None
+        k = 0
         while not stop.is_set():
             st = loop.state
             now = self.clock.now()
@@ -413,8 +415,13 @@ class Run:
             if args.duration and now - self.t0 >= args.duration:
                 self.stop_reason = "duration"
                 break
-            try:  # 10 Hz of the runtime's clock (simulated time in lockstep)
-                await asyncio.to_thread(self.clock.sleep_until, now + 0.1, 0.0, stop)
+            # 10 Hz of the runtime's clock, half a control period off the tick grid (which starts at t0): on
+            # simulated time the supervisor and the control loop then never wake at the same instant, where
+            # which of the two reads the other's state first would be left to the scheduler
+            k = max(k + 1, int((now - self.t0) / _SUPERVISOR_PERIOD_S) + 1)
+            wake = self.t0 + k * _SUPERVISOR_PERIOD_S + self.cfg.period_s / 2
+            try:
+                await asyncio.to_thread(self.clock.sleep_until, wake, 0.0, stop)
             except ClockStopped as e:
                 self.stop_reason = f"lockstep clock stopped: {e}"
                 break
@@ -497,7 +504,10 @@ class Run:
                    "time_to_goal_s": st.time_to_goal_s, "path_length_m": round(path_len, 3),
                    "min_obstacle_distance_m": None, "stop_reason": self.stop_reason, "faults": st.faults,
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
-                   "scene": self.args.scene if self.args.sim else None, "realtime": loop.rt_report,
+                   "scene": self.args.scene if self.args.sim else None,
+                   "scene_params": parse_scene_params(self.args.scene_params) if self.args.sim else None,
+                   "seed": self.args.seed, "rig": self.args.rig if self.args.sim else None,
+                   "command_latency_ms": self.args.latency_ms if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
                    "exteroception": self.extero_final,
                    "joint_bus": self.bus_report(loop), "emulator": self.emulator_final,
