@@ -68,7 +68,28 @@ def main() -> None:
           f"fell {fell}/{n}, T {summary['time_to_goal_s_mean']} s, closest approach median {summary['closest_median_m']} m")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "hil_detours.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
-    print(f"wrote {a.out / 'hil_detours.json'} (each run's folder beside it: trajectory.png, summary.json)")
+    montage(a.out, rows, a.out / "hil_detours.png")
+    print(f"wrote {a.out / 'hil_detours.json'} and hil_detours.png (each run's folder beside them: trajectory.png, "
+          "summary.json)")
+
+
+def montage(out: Path, rows: list[dict], path: Path) -> None:
+    """The runs' trajectory plots on one page, each titled with its outcome."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = 4
+    fig, axes = plt.subplots(-(-len(rows) // cols), cols, figsize=(4 * cols, 2.9 * -(-len(rows) // cols)), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, r in zip(axes.flat, rows):
+        ax.imshow(plt.imread(out / f"layout_{r['layout']}" / "trajectory.png"))
+        outcome = f"arrived {r['time_to_goal_s']:.1f} s" if r["arrived"] else r["stop_reason"]
+        ax.set_title(f"layout {r['layout']}: {outcome}", color="#1e7b34" if r["arrived"] else "#b03a2e", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
