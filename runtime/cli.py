@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 import time
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -219,7 +220,7 @@ class Run:
         elif args.odometry == "groundtruth" and policy is not None:
             from runtime.exteroception import GroundTruthExteroception
 
-            extero = GroundTruthExteroception(self.scene())
+            extero = GroundTruthExteroception(self.scene)
             extra += ["--depth"]
         elif args.odometry == "lidar":
             from runtime.exteroception import RemoteExteroception
@@ -245,9 +246,14 @@ class Run:
         self.closers = [link.close] + ([self.perception.close] if self.perception is not None else [])
         return bus, imu, extero, pose_src, parts, link.keys
 
+    @cached_property
+    def scene_params(self) -> dict:
+        return parse_scene_params(self.args.scene, self.args.seed, self.args.scene_params)
+
+    @cached_property
     def scene(self):
         """The emulator's scene, as this run asked for it (ground-truth height scan, scoring, the plot)."""
-        return build_scene(self.args.scene, seed=self.args.seed, **parse_scene_params(self.args.scene_params))
+        return build_scene(self.args.scene, seed=self.args.seed, **self.scene_params)
 
     def open_robot(self):
         """The robot's drivers from the config's ``io`` section (no emulator, no ground truth)."""
@@ -331,12 +337,12 @@ class Run:
         """The lockstep driver, waiting for the inputs the control loop reads (``runtime.lockstep``)."""
         from runtime.lockstep import LockstepDriver
 
-        inputs = {"state": lambda: None if bus.latest() is None else bus.latest().stamp_ns,
-                  "imu": lambda: None if imu.latest() is None else imu.latest()[0],
-                  "gt": lambda: None if self.gt.latest() is None else self.gt.latest()[0]}
+        def stamp(latest, of=lambda sample: sample[0]):  # the newest sample's stamp, None before the first
+            return lambda: None if (sample := latest()) is None else of(sample)
+
+        inputs = {"state": stamp(bus.latest, lambda js: js.stamp_ns), "imu": stamp(imu.latest), "gt": stamp(self.gt.latest)}
         if extero is not None and extero.depth_source is not None:
-            depth = extero.depth_source
-            inputs["depth"] = lambda: None if depth.latest() is None else depth.latest()[0]
+            inputs["depth"] = stamp(extero.depth_source.latest)
         try:
             self.lockstep = LockstepDriver(self.link, self.clock, self.cfg.period_s, inputs, lambda: bus.last_sent_seq)
             self.lockstep.start()
@@ -455,7 +461,7 @@ class Run:
                 from perception.height_scan import HeightScanGrid
 
                 grid = HeightScanGrid()
-                scene = self.scene()
+                scene = self.scene
                 true_h = grid.sample(scene.height_at, truth[1][None], np.array([yaw]))[0]
                 enc_true = grid.encode(np.array([truth[1][2]]), true_h[None])[0]
                 out["height_scan_rmse_m"] = round(float(np.sqrt(np.mean((scan[1] - enc_true) ** 2))) / grid.scale, 4)
@@ -505,7 +511,7 @@ class Run:
                    "min_obstacle_distance_m": None, "stop_reason": self.stop_reason, "faults": st.faults,
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
                    "scene": self.args.scene if self.args.sim else None,
-                   "scene_params": parse_scene_params(self.args.scene_params) if self.args.sim else None,
+                   "scene_params": self.scene_params if self.args.sim else None,
                    "seed": self.args.seed, "rig": self.args.rig if self.args.sim else None,
                    "command_latency_ms": self.args.latency_ms if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
@@ -513,7 +519,7 @@ class Run:
                    "joint_bus": self.bus_report(loop), "emulator": self.emulator_final,
                    "lockstep": None if self.lockstep is None else self.lockstep.report()}
         if self.args.sim and len(traj):
-            scene = self.scene()
+            scene = self.scene
             if scene.obstacles():
                 summary["min_obstacle_distance_m"] = round(float(scene.distance_to_obstacles(traj[:, 1], traj[:, 2]).min()), 3)
             plot_trajectory(scene, traj, out / "trajectory.png", parse_goal(self.args.goal))
@@ -573,10 +579,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--rig lockstep runs the zenoh bus and ground-truth odometry only: the CAN motors "
                              "(socketcand) and the LiDAR chain run on the wall clock")
         parse_goal(args.goal)
-        try:
-            build_scene(args.scene, seed=args.seed, **parse_scene_params(args.scene_params))
-        except TypeError as e:  # a parameter of the wrong type
-            raise ValueError(f"--scene-params: {e}") from None
+        parse_scene_params(args.scene, args.seed, args.scene_params)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
     except ValueError as e:

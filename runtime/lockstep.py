@@ -18,9 +18,8 @@ One period:
 
 The driver first waits until the emulator sees a subscriber on every input topic (a sample
 published before then would be lost, and waited for in vain), then steps one period, so that
-preflight finds samples; after that only the threads
-attached to the clock (the control loop, the supervisor) move time, each at its own deadlines, and
-a run repeats exactly for a seed.
+preflight finds samples; after that only the threads attached to the clock (the control loop,
+the supervisor) move time, each at its own deadlines, and a run repeats exactly for a seed.
 """
 from __future__ import annotations
 

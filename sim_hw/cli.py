@@ -69,9 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     faults = Faults(args.latency_ms, args.jitter_ms, args.sensor_latency_ms, args.loss, args.reorder)
     try:
-        scene_params = parse_scene_params(args.scene_params)
-        build_scene(args.scene, seed=args.seed, **scene_params)
-    except (ValueError, TypeError) as e:
+        scene_params = parse_scene_params(args.scene, args.seed, args.scene_params)
+    except ValueError as e:
         print(f"guidewalk-sim-hw: {e}", file=sys.stderr)
         return 2
     cfg = EmulatorConfig(scene=args.scene, scene_params=scene_params, seed=args.seed, clock=args.clock, speed=args.speed,

@@ -228,7 +228,7 @@ class EmulatedDepthCamera:
 
 
 class DepthPublisher:
-    """Publishes frames as wire DEPTH messages stamped with their capture time; drops under congestion."""
+    """Publishes frames as wire DEPTH messages stamped with their capture time; drops under congestion (by default)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, scale: float = 0.001,
                  congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP):

@@ -677,9 +677,9 @@ _BUILDERS: dict[str, Callable[..., dict]] = {
 SCENE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 
 
-def parse_scene_params(text: str | None) -> dict:
-    """``--scene-params``: a JSON object of builder parameters (``{"offset": 0.2}``); ValueError names the fault.
-    build_scene then checks the names and the builder the values."""
+def parse_scene_params(name: str, seed: int, text: str | None) -> dict:
+    """``--scene-params``: a JSON object of scene ``name``'s builder parameters (``{"offset": 0.2}``), checked
+    by building the scene once; ValueError names the fault (not an object, unknown names, wrong types or values)."""
     if not text:
         return {}
     try:
@@ -688,6 +688,10 @@ def parse_scene_params(text: str | None) -> dict:
         raise ValueError(f"--scene-params must be a JSON object: {e}") from None
     if not isinstance(params, dict) or "seed" in params:
         raise ValueError("--scene-params must be a JSON object of builder parameters (the seed is --seed)")
+    try:
+        build_scene(name, seed=seed, **params)
+    except TypeError as e:  # a parameter of the wrong type
+        raise ValueError(f"--scene-params: {e}") from None
     return params
 
 
