@@ -5,7 +5,9 @@ says (a fraction beta of the envs follows the teacher for the round; beta falls 
 over ``teacher_rounds`` rounds), the composite teacher labels every visited state
 (``teacher_action``), the labelled tuples join an aggregated dataset, and the student is trained
 with MSE on actions over minibatches drawn from that whole dataset (a fixed number of steps per
-round, so a round's cost does not grow with the dataset).
+round, so a round's cost does not grow with the dataset). The student's guidance head is fitted in the
+same step, ``guidance_coef`` times the MSE between its (v, omega) and DWA's command for the state
+(the ``guidance`` observation group).
 
 Why not rsl_rl's ``Distillation``: it fits the student on the latest rollout only (no aggregation)
 and its models take 1-D groups or its own CNN encoders, while ours is the contract's ``StudentNet``
@@ -28,6 +30,7 @@ from tqdm import tqdm
 from policy.networks import StudentNet
 
 STUDENT_GROUPS = ("proprio", "height_scan", "depth")
+LABEL_GROUPS = ("teacher_action", "guidance")
 
 
 @dataclass
@@ -38,6 +41,7 @@ class DAggerConfig:
     updates_per_round: int = 8  # minibatch steps per round, drawn from the whole aggregated dataset
     batch_size: int = 1024
     learning_rate: float = 5e-4
+    guidance_coef: float = 1.0  # weight of the guidance head's (v, omega) MSE beside the action MSE
     buffer_capacity: int = 100_000  # samples (about 3.5 kB each)
     seed: int = 0
 
@@ -82,7 +86,7 @@ class DAgger:
         self.env, self.student, self.cfg = env, student, cfg
         self.optimizer = torch.optim.Adam(student.parameters(), lr=cfg.learning_rate)
         obs = env.get_observations()
-        shapes = {k: tuple(obs[k].shape[1:]) for k in (*STUDENT_GROUPS, "teacher_action")}
+        shapes = {k: tuple(obs[k].shape[1:]) for k in (*STUDENT_GROUPS, *LABEL_GROUPS)}
         self.dataset = AggregatedDataset(cfg.buffer_capacity, shapes, cfg.seed)
         self.round_index = 0
         self.update_times: list[float] = []
@@ -95,7 +99,7 @@ class DAgger:
         stats = {"success": [], "collision": []}
         self.student.eval()
         for _ in range(cfg.steps_per_round):
-            self.dataset.add({k: obs[k] for k in (*STUDENT_GROUPS, "teacher_action")})
+            self.dataset.add({k: obs[k] for k in (*STUDENT_GROUPS, *LABEL_GROUPS)})
             with torch.inference_mode():
                 action = torch.where(teacher_envs, obs["teacher_action"], student_forward(self.student, obs))
             obs, _, _, extras = env.step(action)
@@ -103,27 +107,28 @@ class DAgger:
             for k, key in (("success", "Nav/success"), ("collision", "Nav/collision")):
                 if key in log:
                     stats[k].append(log[key])
-        loss = self._fit()
+        loss, guidance_loss = self._fit()
         self.round_index += 1
-        return {"loss": loss, "beta": beta, "dataset": float(self.dataset.size),
+        return {"loss": loss, "guidance_loss": guidance_loss, "beta": beta, "dataset": float(self.dataset.size),
                 **{k: float(np.mean(v)) if v else float("nan") for k, v in stats.items()}}
 
-    def _fit(self) -> float:
+    def _fit(self) -> tuple[float, float]:
+        """Action MSE and guidance MSE, each averaged over the round's minibatch steps."""
         self.student.train()
-        losses = []
+        losses, guidance_losses = [], []
         t0 = time.perf_counter()
-        n = 0
         for _ in range(self.cfg.updates_per_round):
             batch = self.dataset.sample(self.cfg.batch_size)
-            pred = student_forward(self.student, batch)
-            loss = torch.nn.functional.mse_loss(pred, batch["teacher_action"])
+            action, guidance = self.student.act_and_guide(*(batch[k] for k in STUDENT_GROUPS))
+            action_loss = torch.nn.functional.mse_loss(action, batch["teacher_action"])
+            guidance_loss = torch.nn.functional.mse_loss(guidance, batch["guidance"])
             self.optimizer.zero_grad()
-            loss.backward()
+            (action_loss + self.cfg.guidance_coef * guidance_loss).backward()
             self.optimizer.step()
-            losses.append(loss.item())
-            n += 1
-        self.update_times.append((time.perf_counter() - t0) / max(1, n))
-        return float(np.mean(losses)) if losses else float("nan")
+            losses.append(action_loss.item())
+            guidance_losses.append(guidance_loss.item())
+        self.update_times.append((time.perf_counter() - t0) / max(1, len(losses)))
+        return (float(np.mean(losses)), float(np.mean(guidance_losses))) if losses else (float("nan"), float("nan"))
 
     def state_dict(self) -> dict:
         return {"student": self.student.state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -151,7 +156,7 @@ def run_dagger(dagger: DAgger, out: Path, rounds: int, checkpoint_every: int = 5
         stats = dagger.round()
         history.append({"round": dagger.round_index, **stats})
         bar.update(1)
-        bar.set_postfix_str(f"loss {stats['loss']:.4f} success {stats['success']:.2f} data {int(stats['dataset'])}")
+        bar.set_postfix_str(f"loss {stats['loss']:.4f} guidance {stats['guidance_loss']:.4f} success {stats['success']:.2f} data {int(stats['dataset'])}")
         if dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds:
             atomic_torch_save(dagger.state_dict(), ckpt)
             with open(out / "stage1_log.jsonl", "a") as f:

@@ -5,9 +5,10 @@
 the BC term reads that pass's action means and costs no extra forward. The labels are the composite
 teacher's actions, stored with the rollout as the ``teacher_action`` observation group.
 
-``StudentActor`` is the contract's student as an rsl_rl model: the same encoders and MLP (same
-parameter names as ``policy.networks.StudentNet``) plus a Gaussian head; the critic is an MLP over
-the privileged ``critic`` group.
+``StudentActor`` is the contract's student as an rsl_rl model: the same encoders, guidance head and
+MLP (same parameter names as ``policy.networks.StudentNet``) plus a Gaussian head; the critic is an
+MLP over the privileged ``critic`` group. The guidance head is Stage 1's: its output enters the MLP
+detached and no Stage-2 loss reaches it, so it stays DWA's estimate while PPO tunes the rest.
 """
 from __future__ import annotations
 
@@ -19,7 +20,11 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from policy.contract import DEFAULT_CONTRACT
-from policy.networks import DEPTH_FEATURES, HIDDEN, SCAN_FEATURES, StudentNet, depth_encoder, scan_encoder
+from policy.networks import (DEPTH_FEATURES, GUIDANCE_DIM, HIDDEN, SCAN_FEATURES, StudentNet, depth_encoder,
+                             guidance_head, scan_encoder)
+
+
+STUDENT_PARTS = ("scan_encoder", "depth_encoder", "guidance_head", "mlp")
 
 
 class StudentActor(MLPModel):
@@ -30,23 +35,25 @@ class StudentActor(MLPModel):
         super().__init__(obs, obs_groups, obs_set, output_dim, **kwargs)
         self.scan_encoder = scan_encoder(DEFAULT_CONTRACT)
         self.depth_encoder = depth_encoder(DEFAULT_CONTRACT)
+        self.guidance_head = guidance_head(self.obs_dim + SCAN_FEATURES + DEPTH_FEATURES)
 
     def _get_latent_dim(self) -> int:
-        return self.obs_dim + SCAN_FEATURES + DEPTH_FEATURES
+        return self.obs_dim + SCAN_FEATURES + DEPTH_FEATURES + GUIDANCE_DIM
 
     def get_latent(self, obs: TensorDict, masks=None, hidden_state=None) -> torch.Tensor:
         proprio = self.obs_normalizer(torch.cat([obs[g] for g in self.obs_groups], dim=-1))
-        return torch.cat([proprio, self.scan_encoder(obs["height_scan"]), self.depth_encoder(obs["depth"])], dim=-1)
+        z = torch.cat([proprio, self.scan_encoder(obs["height_scan"]), self.depth_encoder(obs["depth"])], dim=-1)
+        return torch.cat([z, self.guidance_head(z).detach()], dim=-1)
 
     def load_student(self, student: StudentNet) -> None:
         missing, unexpected = self.load_state_dict(student.state_dict(), strict=False)
-        if unexpected or any(k.startswith(("scan_encoder", "depth_encoder", "mlp")) for k in missing):
+        if unexpected or any(k.startswith(STUDENT_PARTS) for k in missing):
             raise ValueError(f"student weights do not fit the actor: missing {missing}, unexpected {unexpected}")
 
     def student_net(self) -> StudentNet:
         """The deterministic student (action mean) as the exportable ``StudentNet``."""
         net = StudentNet()
-        state = {k: v for k, v in self.state_dict().items() if k.startswith(("scan_encoder", "depth_encoder", "mlp"))}
+        state = {k: v for k, v in self.state_dict().items() if k.startswith(STUDENT_PARTS)}
         net.load_state_dict(state)
         return net
 

@@ -10,7 +10,9 @@ velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). The env then ca
   depth transform;
 - ``critic``: the teacher observation plus pose command and time left (privileged critic, Stage 2);
 - ``teacher_action``: the composite teacher's label for this state in the contract's action space
-  (target = default + scale * action), when a teacher is attached.
+  (target = default + scale * action), when a teacher is attached;
+- ``guidance``: the (v, omega) command the locomotion teacher walks by (DWA's, or the robot's own
+  velocity in the "w/o nav. guidance" ablation), the label of the student's guidance head.
 
 Actions given to ``step`` are the student's, in the contract's space; the residual reference of the
 teacher env is subtracted before the physics, so targets mean the same for both.
@@ -263,6 +265,7 @@ class KuavoNavEnv(KuavoLocoEnv):
         policy = teacher_obs["policy"]
         extra = np.concatenate([pose_cmd, self.time_left()[:, None] * 0.1], 1).astype(np.float32)
         groups = {"policy": policy, "critic": torch.cat([policy, torch.from_numpy(extra)], 1),
+                  "guidance": torch.from_numpy(self.commands[:, :2].astype(np.float32)),
                   **{k: torch.from_numpy(v) for k, v in student.items()}}
         if self.teacher is not None:
             with torch.inference_mode():

@@ -45,8 +45,10 @@ def test_student_groups_follow_the_contract(env):
     assert obs["height_scan"].shape == (env.num_envs, *c.height_scan_shape)
     assert obs["depth"].shape == (env.num_envs, *c.depth_shape)
     assert obs["teacher_action"].shape == (env.num_envs, 26)
+    assert obs["guidance"].shape == (env.num_envs, 2)
+    np.testing.assert_array_equal(obs["guidance"].numpy(), env.commands.astype(np.float32))  # DWA's (v, omega)
     assert obs["critic"].shape[1] == obs["policy"].shape[1] + 4
-    for k in ("proprio", "height_scan", "depth", "teacher_action"):
+    for k in ("proprio", "height_scan", "depth", "teacher_action", "guidance"):
         assert torch.isfinite(obs[k]).all(), k
     assert (obs["depth"] >= -0.5).all() and (obs["depth"] <= 0.5).all()
     time_left = obs["proprio"][:, -3] / 0.1  # before the gait clock, scale 0.1
@@ -133,6 +135,37 @@ def test_reservoir_keeps_a_bounded_uniform_sample():
     assert counts.min() > 60 and counts.max() < 140  # ~100 per round, not only the last rounds
 
 
+def test_dagger_fits_the_guidance_head_to_the_dwa_command(env):
+    """Stage 1 trains the guidance head on the DWA labels: its error on the aggregated data falls, and
+    the action MLP reads the estimate (changing the head's output changes the actions)."""
+    from policy.networks import StudentNet
+    from training.distill import STUDENT_GROUPS, DAgger, DAggerConfig
+
+    import copy
+
+    torch.manual_seed(0)
+    student = StudentNet()
+    untrained = copy.deepcopy(student)
+    dagger = DAgger(env, student, DAggerConfig(steps_per_round=6, updates_per_round=30, batch_size=32,
+                                               buffer_capacity=512, teacher_rounds=1))
+    stats = dagger.round()
+    data = dagger.dataset.sample(dagger.dataset.size)
+    assert data["guidance"].abs().max() > 0.05  # the guidance commanded motion
+
+    def guidance_error(net) -> float:
+        with torch.no_grad():
+            _, g = net.act_and_guide(*(data[k] for k in STUDENT_GROUPS))
+        return torch.nn.functional.mse_loss(g, data["guidance"]).item()
+
+    assert guidance_error(student) < 0.5 * guidance_error(untrained)
+    assert math.isfinite(stats["guidance_loss"])
+    with torch.no_grad():
+        student.guidance_head[-1].bias.add_(torch.tensor([0.0, 1.0]))  # a hard turn
+        turned = student(*(data[k][:4] for k in STUDENT_GROUPS))
+        student.guidance_head[-1].bias.sub_(torch.tensor([0.0, 1.0]))
+        assert (turned - student(*(data[k][:4] for k in STUDENT_GROUPS))).abs().max() > 1e-4
+
+
 def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_path):
     path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "run", nthread=1))
     policy = load_policy(path)  # the loader's contract check and golden pairs
@@ -188,9 +221,12 @@ def test_bc_term_pulls_the_actor_to_the_teacher(env):
     obs, _ = rollout_and_update(probe)
     assert error() == pytest.approx(before, abs=1e-9)
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, alg.critic.parameters()))
+    head_before = [p.detach().clone() for p in alg.actor.guidance_head.parameters()]
     _, losses = rollout_and_update(obs)
     assert "bc" in losses and losses["bc"] > 0.5
     assert error() < before - 1e-3
+    # the guidance head is Stage 1's: no Stage-2 loss moves it
+    assert all(torch.equal(a, b) for a, b in zip(head_before, alg.actor.guidance_head.parameters()))
 
 
 def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
