@@ -3,7 +3,9 @@
 Each env spawns at a terrain tile's start (obstacle fields included) with a goal pose 4.5-6.5 m ahead
 and a time budget. Every ``guidance_every`` steps the batched DWA (``training.dwa``) turns the
 pose, goal and nearby obstacle circles into (v, omega), which become the locomotion teacher's
-velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). The env then carries, per step:
+velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). DWA aims at the goal, or, when a
+wall stands on the straight line to it, at a point down the shortest path (``training.route``).
+The env then carries, per step:
 - ``policy``: the locomotion teacher's privileged observation (``KuavoLocoEnv``);
 - ``proprio``, ``height_scan``, ``depth``: the student's observation, built by the contract's one
   ``assemble`` from a noisy height scan and a ray-cast depth image with the shared noise model and
@@ -35,6 +37,7 @@ from policy.contract import DEFAULT_CONTRACT, PolicyContract, assemble, pose_com
 from drivers.robot import DEPTH_HFOV_DEG
 from sim_hw.mjcf import build_mjcf, home_qpos
 from training.dwa import DWA, DWAConfig
+from training.route import GridRouter, RouteConfig
 from training.env import NUM_ACTIONS, EnvConfig, KuavoLocoEnv
 from training.nav_rewards import NAV_REWARD_TERMS, NavRewardConfig
 from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
@@ -62,6 +65,9 @@ class NavConfig:
     # local minimum), with these in 94 %; level-1 obstacle fields stayed at 83-84 % (64 robots each).
     dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4, horizon=3.0,
                                                              safety_margin=0.15))
+    # Waypoints down the shortest path when the line to the goal is blocked (None: the paper's DWA, aimed
+    # straight at the goal, which orbits in front of a wall centred across that line; training.route).
+    route: RouteConfig | None = field(default_factory=RouteConfig)
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
@@ -132,6 +138,8 @@ class KuavoNavEnv(KuavoLocoEnv):
         self.scan_bias = np.zeros(n)
         self.min_obstacle_distance = np.full(n, np.inf)
         self.student_action = np.zeros((n, NUM_ACTIONS))
+        self.router = GridRouter(n, cfg.route) if cfg.route is not None else None
+        self._route_stale = np.ones(n, dtype=bool)  # goal or tile changed since the last plan
         self._obs_calls = 0
         self._depth = None
         cfg.rewards.validate(NAV_REWARD_TERMS)
@@ -187,6 +195,7 @@ class KuavoNavEnv(KuavoLocoEnv):
         self.min_obstacle_distance[ids] = np.inf
         self.student_action[ids] = 0.0
         self.commands[ids] = 0.0
+        self._route_stale[ids] = True
 
     def _resample_commands(self, ids: np.ndarray) -> None:
         self.cmd_timer[ids] = np.inf  # commands come from the navigation guidance
@@ -228,7 +237,15 @@ class KuavoNavEnv(KuavoLocoEnv):
             vel = self.commands[:, :2].copy()
             circles = self._circles[self.level, self.tile_type]
             mask = self._circle_mask[self.level, self.tile_type]
-            v, w = self.dwa(torch.from_numpy(pose), torch.from_numpy(vel), torch.from_numpy(self.goal[:, :2]),
+            aim = self.goal[:, :2]
+            if self.router is not None:
+                stale = np.flatnonzero(self._route_stale)
+                if len(stale):
+                    origin = self.terrain.origins[self.level[stale], self.tile_type[stale]]
+                    self.router.plan(stale, origin, self.goal[stale, :2], circles[stale], mask[stale])
+                    self._route_stale[stale] = False
+                aim = self.router.carrots(pose[:, :2])
+            v, w = self.dwa(torch.from_numpy(pose), torch.from_numpy(vel), torch.from_numpy(aim),
                             torch.from_numpy(circles), torch.from_numpy(mask))
             v, w = v.numpy(), w.numpy()
         else:  # ablation "w/o nav. guidance" (paper 4.1): the command is the robot's own current velocity

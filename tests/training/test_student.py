@@ -85,6 +85,18 @@ def test_teacher_scans_the_walkable_ground_and_the_student_the_obstacles_too(env
     env.base_pos[:], env.yaw[:] = kept
 
 
+def test_guidance_routes_to_each_episodes_goal(env):
+    """The waypoint router plans for the goal and tile of each env's current episode (re-planned at reset)."""
+    env.step(torch.zeros(env.num_envs, 26))
+    env._reset_envs(np.array([0]))
+    env.goal[0, :2] += 0.3  # as the evaluation's one-start figure does after the reset
+    env._obs_calls = 0  # the next observation runs the guidance
+    env._observations()
+    np.testing.assert_array_equal(env.router.goal, env.goal[:, :2])
+    np.testing.assert_array_equal(env.router.origin, env.terrain.origins[env.level, env.tile_type])
+    assert not env._route_stale.any()
+
+
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
     """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
     step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
