@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--ppo-iterations", type=int, default=None, help="train Stage 2 until this iteration")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--nthread", type=int, default=2, help="physics threads")
+    s.add_argument("--route", action="store_true",
+                   help="aim DWA down a shortest path when a wall blocks the line to the goal (training.route)")
     v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
     who = v.add_mutually_exclusive_group(required=True)
     who.add_argument("--policy", type=Path, help="exported student (TorchScript)")
@@ -80,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.teacher.is_file():
             p.error(f"no teacher checkpoint at {args.teacher}")
         out = args.out or Path(f"runs/student_{args.preset}" + (f"_{args.ablation}" if args.ablation else ""))
-        path = train_student(StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread),
-                             args.dagger_rounds, args.ppo_iterations)
+        run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route)
+        path = train_student(run, args.dagger_rounds, args.ppo_iterations)
         print(f"student: {path}")
     elif args.cmd == "eval":
         from policy.export import ContractError

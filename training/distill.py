@@ -156,7 +156,8 @@ def run_dagger(dagger: DAgger, out: Path, rounds: int, checkpoint_every: int = 5
         stats = dagger.round()
         history.append({"round": dagger.round_index, **stats})
         bar.update(1)
-        bar.set_postfix_str(f"loss {stats['loss']:.4f} guidance {stats['guidance_loss']:.4f} success {stats['success']:.2f} data {int(stats['dataset'])}")
+        bar.set_postfix_str(f"loss {stats['loss']:.4f} guidance {stats['guidance_loss']:.4f} "
+                            f"success {stats['success']:.2f} data {int(stats['dataset'])}")
         if dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds:
             atomic_torch_save(dagger.state_dict(), ckpt)
             with open(out / "stage1_log.jsonl", "a") as f:

@@ -3,8 +3,8 @@
 Each env spawns at a terrain tile's start (obstacle fields included) with a goal pose 4.5-6.5 m ahead
 and a time budget. Every ``guidance_every`` steps the batched DWA (``training.dwa``) turns the
 pose, goal and nearby obstacle circles into (v, omega), which become the locomotion teacher's
-velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). DWA aims at the goal, or, when a
-wall stands on the straight line to it, at a point down the shortest path (``training.route``).
+velocity command: the composite teacher pi_t = pi_lt(DWA(o), o). DWA aims at the goal, or, with
+``route`` set and a wall on the straight line to it, at a point down the shortest path (``training.route``).
 The env then carries, per step:
 - ``policy``: the locomotion teacher's privileged observation (``KuavoLocoEnv``);
 - ``proprio``, ``height_scan``, ``depth``: the student's observation, built by the contract's one
@@ -65,9 +65,13 @@ class NavConfig:
     # local minimum), with these in 94 %; level-1 obstacle fields stayed at 83-84 % (64 robots each).
     dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4, horizon=3.0,
                                                              safety_margin=0.15))
-    # Waypoints down the shortest path when the line to the goal is blocked (None: the paper's DWA, aimed
-    # straight at the goal, which orbits in front of a wall centred across that line; training.route).
-    route: RouteConfig | None = field(default_factory=RouteConfig)
+    # Waypoints down the shortest path when the line to the goal is blocked (training.route); None, the
+    # default, is the paper's DWA aimed straight at the goal. Routed, the composite teacher walks round a
+    # wall centred across that line (the default course, 16 of 16 training-env runs; plain DWA orbits in
+    # front of it), but 360 DAgger rounds on routed labels left the student worse on level-1 detours
+    # (61 % arrived against 81 % on plain labels, 64 robots each): it stays an option until a student
+    # learns from it.
+    route: RouteConfig | None = None
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's

@@ -104,7 +104,8 @@ class GridRouter:
             self.next_cell[i] = -1
             if not self.planned[i]:
                 continue
-            near = 1.0 + cfg.clearance_cost * np.clip(1.0 - (gap - cfg.inflation) / max(cfg.clearance, 1e-9), 0.0, 1.0)
+            closeness = np.clip(1.0 - (gap - cfg.inflation) / max(cfg.clearance, 1e-9), 0.0, 1.0)
+            near = 1.0 + cfg.clearance_cost * closeness
             free = ~blocked[a] & ~blocked[b]
             w = length[free] * 0.5 * (near[a[free]] + near[b[free]])
             n = len(pts)

@@ -28,6 +28,7 @@ from policy.networks import HIDDEN, StudentNet
 from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.distill import DAgger, DAggerConfig, run_dagger
 from training.nav_env import KuavoNavEnv, NavConfig
+from training.route import RouteConfig
 from training.teacher import atomic_save
 from training.terrain import TERRAIN_TYPES, TerrainConfig
 
@@ -54,6 +55,7 @@ class StudentRun:
     ablation: str | None = None
     seed: int = 0
     nthread: int = 2
+    route: bool = False  # DWA aimed down a shortest path round walls (training.route)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -71,13 +73,13 @@ class StudentRun:
 
 
 def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: int = 2,
-               navigation_guidance: bool = True, num_envs: int | None = None) -> NavConfig:
+               navigation_guidance: bool = True, num_envs: int | None = None, route: bool = False) -> NavConfig:
     """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid and
     walls across the line to the goal ``detour_rows``, each a different layout at every level: a student
     that saw one layout per level learnt those layouts."""
     p = PRESETS[preset]
     types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
-    cfg = NavConfig(navigation_guidance=navigation_guidance)
+    cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None)
     cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
                       terrain=TerrainConfig(types=types, levels=p["levels"]))
@@ -124,7 +126,8 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     run.out.mkdir(parents=True, exist_ok=True)
     p = PRESETS[run.preset]
     teacher = TeacherCheckpoint.read(run.teacher)
-    cfg = nav_config(run.preset, teacher, run.seed, run.nthread, navigation_guidance=run.ablation != "no_nav_guidance")
+    cfg = nav_config(run.preset, teacher, run.seed, run.nthread, navigation_guidance=run.ablation != "no_nav_guidance",
+                     route=run.route)
     env = make_env(teacher, cfg)
     student = StudentNet()
     timings: dict[str, float] = {}

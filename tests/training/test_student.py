@@ -26,7 +26,7 @@ def teacher_ckpt(tmp_path_factory):
 @pytest.fixture(scope="module")
 def env(teacher_ckpt):
     t = TeacherCheckpoint.read(teacher_ckpt)
-    e = make_env(t, nav_config("smoke", t, seed=3, nthread=1))
+    e = make_env(t, nav_config("smoke", t, seed=3, nthread=1, route=True))
     yield e
     e.close()
 
