@@ -662,7 +662,7 @@ def _course() -> dict:
 
     The terrain pieces stand behind the start, off the walk: beside the wall, 0.9 m from its ends, the
     way round ran along their side faces, which no training tile puts beside a robot's path, and the
-    composite teacher fell there in 13-15 of 16 training-env runs (routed or plain DWA). Out to the sides (2.5-3 m off the line)
+    composite teacher fell there in 13 of 16 training-env runs. Out to the sides (2.5-3 m off the line)
     they left the LiDAR too little to fix the standing robot's pose; behind it they still do."""
     x0 = -4.0
     wall = Box("course_wall", (2.75, 0.0, 0.5), (0.2, 0.6, 0.5), kind="obstacle")
