@@ -658,21 +658,15 @@ def _detour(wall_length: float = 1.2, wall_distance: float = 2.5, offset: float 
 
 def _course() -> dict:
     """The demo course: flat start, goal 5.5 m ahead behind a wall that blocks the straight line, a post
-    beside the detour, and behind the start a 5 deg ramp with landing (left) and three 8 cm rises (right).
-
-    The terrain pieces stand behind the start, off the walk: beside the wall, 0.9 m from its ends, the
-    way round ran along their side faces, which no training tile puts beside a robot's path, and the
-    composite teacher fell there in 13 of 16 training-env runs. Out to the sides (2.5-3 m off the line)
-    they left the LiDAR too little to fix the standing robot's pose; behind it they still do."""
-    x0 = -4.0
+    beside the detour, and off to the sides a 5 deg ramp with landing (left) and three 8 cm rises (right)."""
     wall = Box("course_wall", (2.75, 0.0, 0.5), (0.2, 0.6, 0.5), kind="obstacle")
     post = Cylinder("course_post", (4.3, -0.5), 0.15, 1.0)
-    ramp = _ramp("course_ramp", x0, 2.0, 1.0, 2.0, math.radians(5.0), up=True)
+    ramp = _ramp("course_ramp", 1.5, 2.0, 1.0, 2.0, math.radians(5.0), up=True)
     rise = 2.0 * math.tan(math.radians(5.0))
-    landing = Box("course_ramp_landing", (x0 + 2.5, 2.0, rise / 2), (0.5, 0.5, rise / 2))
-    steps = _flight("course_", x0, -2.0, 1.0, 0.08, 0.3, 3, 1.0, up=True)
+    landing = Box("course_ramp_landing", (4.0, 2.0, rise / 2), (0.5, 0.5, rise / 2))
+    steps = _flight("course_", 1.5, -2.0, 1.0, 0.08, 0.3, 3, 1.0, up=True)
     return dict(boxes=(wall, ramp, landing, *steps), cylinders=(post,), goal=(5.5, 0.0, 0.0),
-                extent=(x0 - 1.0, 6.5, -3.0, 3.0))
+                extent=(-1.0, 6.5, -3.0, 3.0))
 
 
 _BUILDERS: dict[str, Callable[..., dict]] = {
