@@ -67,10 +67,10 @@ class NavConfig:
                                                              safety_margin=0.15))
     # Waypoints down the shortest path when the line to the goal is blocked (training.route); None, the
     # default, is the paper's DWA aimed straight at the goal. Routed, the composite teacher walks round a
-    # wall centred across that line (the default course, 16 of 16 training-env runs; plain DWA orbits in
-    # front of it), but 360 DAgger rounds on routed labels left the student worse on level-1 detours
-    # (61 % arrived against 81 % on plain labels, 64 robots each): it stays an option until a student
-    # learns from it.
+    # wall centred across that line (the default course's wall and post alone: 14 of 16 training-env
+    # runs, plain DWA 6, orbiting in front of it), but 360 DAgger rounds on routed labels left the student
+    # worse on level-1 detours (61 % arrived against 81 % on plain labels, 64 robots each): it stays an
+    # option until a student learns from it.
     route: RouteConfig | None = None
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
