@@ -3,8 +3,8 @@
 Why: DWA's heading term points straight at the goal. With a wall centred across that line (the
 default course: goal 5.5 m behind a 1.2 m wall) the robot turns off to one side, the wall leaves
 the camera's view, the heading term swings it back, and it orbits at full speed. In the 2D sandbox
-(unicycle, first-order tracking) plain DWA reached that goal from headings of +-0.3 rad in 12 % of
-64 runs and from straight ahead in none; a composite teacher cannot teach the student what its
+(unicycle, first-order tracking; tests/training/test_route.py) plain DWA reached that goal from
+headings of +-0.3 rad in 22 % of 32 runs and from straight ahead in none; a composite teacher cannot teach the student what its
 guidance cannot do. A path over the scene's obstacle list (privileged, like the DWA's obstacles)
 settles which way round before the wall is reached, and every step of it stays consistent with
 where the robot already is, so DAgger's labels follow the student's own choice of side.
@@ -64,6 +64,9 @@ class GridRouter:
                              indexing="ij")
         self._cells = np.stack([gx.ravel(), gy.ravel()], 1)  # (C, 2) centres relative to the origin, x major
         self._edges = self._grid_edges()
+        r = 3  # start-cell search: offsets within 0.3 m, nearest first
+        off = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)], dtype=float)
+        self._start_offsets = off[np.argsort(np.hypot(off[:, 0], off[:, 1]), kind="stable")] * cfg.resolution
         c = self.nx * self.ny
         self.origin = np.zeros((num_envs, 2))
         self.goal = np.zeros((num_envs, 2))
@@ -151,10 +154,7 @@ class GridRouter:
     def _start_cells(self, rel: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """The robot's cell, or the nearest connected one within 0.3 m when it stands in a blocked or
         cut-off cell (close to an obstacle); -1 when there is none."""
-        r = 3
-        off = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)], dtype=float)
-        off = off[np.argsort(np.hypot(off[:, 0], off[:, 1]), kind="stable")]
-        cand = self._cell_of((rel[:, None, :] + off[None] * self.cfg.resolution).reshape(-1, 2)).reshape(len(rel), -1)
+        cand = self._cell_of((rel[:, None, :] + self._start_offsets[None]).reshape(-1, 2)).reshape(len(rel), -1)
         ok = cand >= 0
         safe = np.maximum(cand, 0)
         connected = ok & ~self.blocked[rows[:, None], safe] & (self.next_cell[rows[:, None], safe] >= 0)

@@ -150,10 +150,10 @@ def test_reservoir_keeps_a_bounded_uniform_sample():
 def test_dagger_fits_the_guidance_head_to_the_dwa_command(env):
     """Stage 1 trains the guidance head on the DWA labels: its error on the aggregated data falls, and
     the action MLP reads the estimate (changing the head's output changes the actions)."""
+    import copy
+
     from policy.networks import StudentNet
     from training.distill import STUDENT_GROUPS, DAgger, DAggerConfig
-
-    import copy
 
     torch.manual_seed(0)
     student = StudentNet()
