@@ -656,17 +656,36 @@ def _detour(wall_length: float = 1.2, wall_distance: float = 2.5, offset: float 
                 extent=(-1.0, goal_x + 1.5, -2.0, 2.0))
 
 
+def _room(prefix: str, x: tuple[float, float], y: tuple[float, float], height: float = 1.5,
+          thickness: float = 0.2) -> tuple[Box, ...]:
+    """Four walls round the inside rectangle x x y: the structure a lab gives the LiDAR in every direction."""
+    (x0, x1), (y0, y1), t = x, y, thickness / 2
+    cx, cy, hx, hy, hz = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2 + thickness, (y1 - y0) / 2, height / 2
+    return (Box(f"{prefix}wall_back", (x0 - t, cy, hz), (t, hy, hz), kind="obstacle"),
+            Box(f"{prefix}wall_front", (x1 + t, cy, hz), (t, hy, hz), kind="obstacle"),
+            Box(f"{prefix}wall_right", (cx, y0 - t, hz), (hx, t, hz), kind="obstacle"),
+            Box(f"{prefix}wall_left", (cx, y1 + t, hz), (hx, t, hz), kind="obstacle"))
+
+
 def _course() -> dict:
-    """The demo course: flat start, goal 5.5 m ahead behind a wall that blocks the straight line, a post
-    beside the detour, and off to the sides a 5 deg ramp with landing (left) and three 8 cm rises (right)."""
+    """The demo course, in a 10 x 7 m room: flat start, goal 5.5 m ahead behind a wall that blocks the
+    straight line, a post beside the detour, and off to the sides a 5 deg ramp with landing (left) and
+    three 8 cm rises (right).
+
+    The ways round the wall keep 1.5 m clear of the ramp's and the steps' side faces: no training tile
+    puts a terrain edge beside a robot's path, and at 0.9 m the composite teacher fell beside them in
+    15 of 16 runs. The room's walls pin the standing robot's LiDAR odometry, which the pieces at the
+    sides did before (moved out without the room, it lost its fix: 0.13-0.76 m)."""
     wall = Box("course_wall", (2.75, 0.0, 0.5), (0.2, 0.6, 0.5), kind="obstacle")
     post = Cylinder("course_post", (4.3, -0.5), 0.15, 1.0)
-    ramp = _ramp("course_ramp", 1.5, 2.0, 1.0, 2.0, math.radians(5.0), up=True)
+    side = 2.6  # the pieces' centre lines; 1 m wide, so their inner faces stand 1.5 m from the wall's ends
+    ramp = _ramp("course_ramp", 1.5, side, 1.0, 2.0, math.radians(5.0), up=True)
     rise = 2.0 * math.tan(math.radians(5.0))
-    landing = Box("course_ramp_landing", (4.0, 2.0, rise / 2), (0.5, 0.5, rise / 2))
-    steps = _flight("course_", 1.5, -2.0, 1.0, 0.08, 0.3, 3, 1.0, up=True)
-    return dict(boxes=(wall, ramp, landing, *steps), cylinders=(post,), goal=(5.5, 0.0, 0.0),
-                extent=(-1.0, 6.5, -3.0, 3.0))
+    landing = Box("course_ramp_landing", (4.0, side, rise / 2), (0.5, 0.5, rise / 2))
+    steps = _flight("course_", 1.5, -side, 1.0, 0.08, 0.3, 3, 1.0, up=True)
+    room = _room("course_room_", (-1.5, 8.5), (-3.5, 3.5))  # the front wall 3 m past the goal: out of depth range
+    return dict(boxes=(wall, ramp, landing, *steps, *room), cylinders=(post,), goal=(5.5, 0.0, 0.0),
+                extent=(-1.7, 8.7, -3.7, 3.7))
 
 
 _BUILDERS: dict[str, Callable[..., dict]] = {

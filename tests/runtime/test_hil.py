@@ -144,9 +144,9 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
     # 10 Hz frames for ~8 s: quiet runs map 60-75 of them, one beside a training run 10 (the chain skips
     # frames it cannot keep up with)
     assert ext["health"]["terrain"]["scans"] > 8, ext
-    # standing at the course's start (the wall and post 2.5-4.5 m ahead pin x and y; an open floor would not):
-    # in its own process the runs gave 1.0-2.2 cm odometry error and 1.4-3.0 cm height-scan RMSE at the
-    # emulator's 60k pts/s. Inline, sharing the runtime's GIL, most scans come out degenerate and the error
+    # standing at the course's start (its room's walls pin x, y and yaw; an open floor would not): in its
+    # own process quiet runs gave 0.24-0.27 cm odometry error and 0.5-0.6 cm height-scan RMSE at the
+    # emulator's 60k pts/s (1.0-2.2 cm and 1.4-3.0 cm before the course had its room). Inline, sharing the runtime's GIL, most scans come out degenerate and the error
     # was 0.07-1.2 m: that mode only has to deliver the data.
     assert np.isfinite(ext["odometry_error_m"]) and np.isfinite(ext["height_scan_rmse_m"])
     if perception == "process":

@@ -273,6 +273,18 @@ def test_course_blocks_straight_line():
     assert steps[:2] == [0.08, 0.16]
 
 
+def test_course_is_a_room_and_its_ways_round_the_wall_keep_clear_of_the_terrain():
+    s = build_scene("course")
+    r = np.linspace(0.0, 12.0, 1201)
+    for a in np.linspace(-math.pi, math.pi, 72, endpoint=False):  # every bearing from the start meets a wall
+        assert s.distance_to_obstacles(r * math.cos(a), r * math.sin(a)).min() == 0.0
+    xmin, xmax, ymin, ymax = s.extent
+    assert all(xmin <= b.center[0] <= xmax and ymin <= b.center[1] <= ymax for b in s.boxes)
+    wall = next(b for b in s.boxes if b.name == "course_wall")
+    inner = min(abs(b.center[1]) - b.half_size[1] for b in s.boxes if b.kind == "terrain")
+    assert inner - (abs(wall.center[1]) + wall.half_size[1]) >= 1.5 - 1e-9  # the ramp's and steps' side faces
+
+
 def test_detour_wall_blocks_the_line_and_leaves_a_way_round():
     s = build_scene("detour")
     assert s == build_scene("detour") and s.goal == (5.0, 0.0, 0.0) and s.params["wall_length"] == 1.2
