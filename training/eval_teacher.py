@@ -23,9 +23,24 @@ from tqdm import tqdm
 from training.composite_teacher import TeacherCheckpoint
 from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config
-from training.terrain import TERRAIN_TYPES
+from training.terrain import TERRAIN_TYPES, level_params
 
 ROBOTS = ("randomised", "nominal")
+_PLATFORM_BACK_X = -1.0  # the down tiles' start platforms begin 1 m behind the start (sim_hw.scenes)
+
+
+def off_the_edge(kind: str, xy: np.ndarray, params: dict) -> np.ndarray:
+    """Whether falls at tile-frame positions ``xy`` (N, 2; the start at the origin, +x ahead) lie beside the
+    feature (wider than its half-width ``params["width"]``) or behind a down tile's start platform: where
+    a turning robot walks off a raised tile rather than over the stairs or the ramp. Stepping off is the
+    beam's own test, and flat ground has no edge."""
+    xy = np.atleast_2d(xy)
+    if kind in ("flat", "beam"):
+        return np.zeros(len(xy), dtype=bool)
+    off = np.abs(xy[:, 1]) > params["width"] / 2
+    if kind.endswith("_down"):
+        off |= xy[:, 0] < _PLATFORM_BACK_X
+    return off
 
 
 def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100, level: int = 2, seed: int = 123,
@@ -61,9 +76,11 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         obs = env._observations()
         fell = np.zeros(episodes, dtype=bool)
         done = np.zeros(episodes, dtype=bool)
+        fall_xy = np.zeros((episodes, 2))
         vx_err, wz_err = [[] for _ in range(episodes)], [[] for _ in range(episodes)]
         with torch.inference_mode():
             for _ in range(env.max_episode_length):
+                before = env.base_pos[:, :2].copy()  # a step is reset by the time it returns
                 obs, _, dones, extras = env.step(policy(obs))
                 live = ~done
                 err_v = np.abs(env.base_lin_vel[:, 0] - env.commands[:, 0])
@@ -72,7 +89,9 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                     vx_err[i].append(err_v[i])
                     wz_err[i].append(err_w[i])
                 d = dones.numpy() & live
-                fell |= d & ~extras["time_outs"].numpy()
+                fall = d & ~extras["time_outs"].numpy()
+                fell |= fall
+                fall_xy[fall] = before[fall]  # one policy step before the fall
                 done |= d
                 if done.all():
                     break
@@ -80,18 +99,22 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
+                         "falls_off_the_edge": int(off_the_edge(kind, fall_xy[fell] - env.terrain.origins[lvl, 0],
+                                                                level_params(kind, lvl, cfg.terrain.levels,
+                                                                             cfg.terrain.tile_width)).sum()),
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
     return results
 
 
 def format_table(results: dict) -> str:
-    rows = ["| terrain | episodes | level | robot | commands | fall rate | vx error (m/s) | wz error (rad/s) |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| terrain | episodes | level | robot | commands | fall rate | of them off the tile's edges | vx error (m/s) "
+            "| wz error (rad/s) |", "|---|---|---|---|---|---|---|---|---|"]
     for kind, r in results.items():
         cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
         rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r['robot']} | {cmd} | "
-                    f"{100 * r['fall_rate']:.1f} % | {r['vx_error_mps']:.3f} | {r['wz_error_radps']:.3f} |")
+                    f"{100 * r['fall_rate']:.1f} % | {r['falls_off_the_edge']} | {r['vx_error_mps']:.3f} "
+                    f"| {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 
 

@@ -288,6 +288,15 @@ def test_eval_scores_the_composite_teacher_on_the_same_scenes(teacher_ckpt):
     assert 0.0 <= result["NSR"] <= 100.0 and result["joint_acc"] > 0
 
 
+def test_falls_beside_or_behind_a_raised_tile_count_as_off_its_edge():
+    from training.eval_teacher import off_the_edge
+
+    xy = np.array([[2.0, 0.0], [2.0, 1.9], [0.5, -1.9], [-1.2, 0.0], [0.3, 0.2]])  # a 3.6 m wide tile
+    np.testing.assert_array_equal(off_the_edge("stairs_down", xy, {"width": 3.6}), [0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(off_the_edge("slope_up", xy, {"width": 3.6}), [0, 1, 1, 0, 0])
+    assert not off_the_edge("beam", xy, {"width": 0.5}).any() and not off_the_edge("flat", xy, {}).any()
+
+
 def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     from training.eval_teacher import run
     from training.terrain import TERRAIN_TYPES
@@ -297,6 +306,7 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     assert set(results) == set(TERRAIN_TYPES)
     for r in results.values():
         assert 0.0 <= r["fall_rate"] <= 1.0 and r["episodes"] == 2
+        assert 0 <= r["falls_off_the_edge"] <= round(r["fall_rate"] * r["episodes"])
         assert r["vx_range"] == [0.2, 0.5] and r["wz_range"] == [-1.0, 1.0]
     with pytest.raises(ValueError, match="vx_max"):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
