@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from training.eval_teacher import ROBOTS
+from training.nav_env import LEVEL_SAMPLING
 from training.physics_backend import PHYSICS
 from training.student import ABLATIONS
 from training.student import PRESETS as STUDENT_PRESETS
@@ -46,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--nthread", type=int, default=2, help="physics threads")
     s.add_argument("--route", action="store_true",
                    help="aim DWA down a shortest path when a wall blocks the line to the goal (training.route)")
+    s.add_argument("--levels", choices=LEVEL_SAMPLING, default="curriculum",
+                   help="each episode's terrain level: the success curriculum, or a uniform draw over all levels")
     v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
     who = v.add_mutually_exclusive_group(required=True)
     who.add_argument("--policy", type=Path, help="exported student (TorchScript)")
@@ -82,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.teacher.is_file():
             p.error(f"no teacher checkpoint at {args.teacher}")
         out = args.out or Path(f"runs/student_{args.preset}" + (f"_{args.ablation}" if args.ablation else ""))
-        run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route)
+        run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route, args.levels)
         path = train_student(run, args.dagger_rounds, args.ppo_iterations)
         print(f"student: {path}")
     elif args.cmd == "eval":

@@ -42,6 +42,7 @@ from training.env import NUM_ACTIONS, EnvConfig, KuavoLocoEnv
 from training.nav_rewards import NAV_REWARD_TERMS, NavRewardConfig
 from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
 
+LEVEL_SAMPLING = ("curriculum", "uniform")
 TeacherFn = Callable[[TensorDict], torch.Tensor]  # teacher observation group -> teacher (residual) actions
 
 
@@ -72,6 +73,11 @@ class NavConfig:
     # worse on level-1 detours (61 % arrived against 81 % on plain labels, 64 robots each): it stays an
     # option until a student learns from it.
     route: RouteConfig | None = None
+    # Each episode's difficulty level: "curriculum" moves a robot up a level after a success and down
+    # after a failure (the terrain grid's geography); "uniform" draws it afresh at every reset. Under the
+    # curriculum a student that succeeds in under half its episodes stays at level 0 (mean level 0.07
+    # over Stage 2 from the 1090-round student), so Stage 1's dataset never held a step over 2 cm.
+    levels: str = "curriculum"
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
@@ -147,10 +153,14 @@ class KuavoNavEnv(KuavoLocoEnv):
         self._obs_calls = 0
         self._depth = None
         cfg.rewards.validate(NAV_REWARD_TERMS)
+        if cfg.levels not in LEVEL_SAMPLING:
+            raise ValueError(f"levels must be one of {LEVEL_SAMPLING}, not {cfg.levels!r}")
         if (cfg.env.gait_period, cfg.env.policy_dt) != (contract.gait_period_s, contract.dt):
             raise ValueError(f"the env's gait period and step ({cfg.env.gait_period}, {cfg.env.policy_dt}) s must be "
                              f"the contract's ({contract.gait_period_s}, {contract.dt}) s: the student's clock is the teacher's")
         env_cfg = replace(cfg.env, rewards=cfg.rewards, amp=False, spawn_yaw=cfg.spawn_yaw)
+        if cfg.levels == "uniform":
+            env_cfg = replace(env_cfg, max_init_level=env_cfg.terrain.levels - 1)
         super().__init__(env_cfg)
         self.dwa = DWA(cfg.dwa)
         self.raycaster = DepthRaycaster(self.base_model, contract)
@@ -303,8 +313,12 @@ class KuavoNavEnv(KuavoLocoEnv):
         return log
 
     def _update_curriculum(self, done_ids: np.ndarray) -> None:
-        """Level up on success, down on failure (the terrain grid's geography curriculum)."""
+        """Level up on success, down on failure (the terrain grid's geography curriculum), or a fresh
+        uniform draw (``NavConfig.levels``)."""
         if len(done_ids) == 0:
+            return
+        if self.nav.levels == "uniform":
+            self.level[done_ids] = self.rng.integers(0, self.cfg.terrain.levels, len(done_ids))
             return
         ok = (self.goal_distance()[done_ids] < 1.0) & ~self._terminated[done_ids]
         lvl = self.level[done_ids] + ok.astype(int) - (~ok).astype(int)

@@ -56,6 +56,7 @@ class StudentRun:
     seed: int = 0
     nthread: int = 2
     route: bool = False  # DWA aimed down a shortest path round walls (training.route)
+    levels: str = "curriculum"  # each episode's difficulty level (NavConfig.levels)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -73,13 +74,14 @@ class StudentRun:
 
 
 def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: int = 2,
-               navigation_guidance: bool = True, num_envs: int | None = None, route: bool = False) -> NavConfig:
+               navigation_guidance: bool = True, num_envs: int | None = None, route: bool = False,
+               levels: str = "curriculum") -> NavConfig:
     """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid and
     walls across the line to the goal ``detour_rows``, each a different layout at every level: a student
     that saw one layout per level learnt those layouts."""
     p = PRESETS[preset]
     types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
-    cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None)
+    cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels)
     cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
                       terrain=TerrainConfig(types=types, levels=p["levels"]))
@@ -127,12 +129,13 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     p = PRESETS[run.preset]
     teacher = TeacherCheckpoint.read(run.teacher)
     cfg = nav_config(run.preset, teacher, run.seed, run.nthread, navigation_guidance=run.ablation != "no_nav_guidance",
-                     route=run.route)
+                     route=run.route, levels=run.levels)
     env = make_env(teacher, cfg)
     student = StudentNet()
     timings: dict[str, float] = {}
     provenance: dict = {"teacher": str(run.teacher), "teacher_iteration": teacher.iteration, "preset": run.preset,
-                        "ablation": run.ablation, "seed": run.seed, "commit": _git_commit()}
+                        "ablation": run.ablation, "seed": run.seed, "route": run.route, "levels": run.levels,
+                        "commit": _git_commit()}
     t0 = time.time()
     if run.stage1:
         dcfg = replace(p["dagger"], seed=run.seed)

@@ -13,8 +13,10 @@ import torch
 from policy.export import load_policy
 from training.composite_teacher import TeacherCheckpoint
 from training.distill import AggregatedDataset
+from training.nav_env import KuavoNavEnv, NavConfig
 from training.student import StudentRun, make_env, nav_config, train_student
 from training.teacher import train_teacher
+from training.terrain import TerrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +97,28 @@ def test_guidance_routes_to_each_episodes_goal(env):
     np.testing.assert_array_equal(env.router.goal, env.goal[:, :2])
     np.testing.assert_array_equal(env.router.origin, env.terrain.origins[env.level, env.tile_type])
     assert not env._route_stale.any()
+
+
+def test_uniform_levels_keep_every_difficulty_in_the_data_whatever_the_student_does():
+    """Under the success curriculum failing robots sink to level 0; drawn uniformly, every level stays."""
+    cfg = NavConfig(levels="uniform")
+    cfg.env = replace(cfg.env, num_envs=48, nthread=1, terrain=TerrainConfig(types=("flat",), levels=3))
+    env = KuavoNavEnv(cfg)
+    try:
+        ids = np.arange(env.num_envs)
+        assert set(env.level.tolist()) == {0, 1, 2}  # the first episodes too
+        env._terminated = np.ones(env.num_envs, dtype=bool)  # every episode ended in a fall
+        for _ in range(2):
+            env._update_curriculum(ids)
+            assert set(env.level.tolist()) == {0, 1, 2}
+        env.nav = replace(cfg, levels="curriculum")
+        for _ in range(2):
+            env._update_curriculum(ids)
+        assert set(env.level.tolist()) == {0}
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="levels must be one of"):
+        KuavoNavEnv(replace(cfg, levels="random"))
 
 
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
