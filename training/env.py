@@ -65,6 +65,9 @@ class DomainRandConfig:
     push_velocity: float = 0.4  # m/s, max base velocity change of a push
 
 
+LEVEL_RULES = ("distance", "survival")
+
+
 @dataclass
 class EnvConfig:
     num_envs: int = 1024
@@ -84,6 +87,13 @@ class EnvConfig:
     rewards: RewardConfig = field(default_factory=RewardConfig)
     amp: bool = True
     max_init_level: int = 0
+    # Terrain curriculum. "distance" (legged_gym's): up a level after walking half a tile, down after
+    # less than a quarter of the commanded distance. Under commands that turn at up to 1 rad/s few robots
+    # walk 4 m from their spawn: at teacher iteration 890, 74 % of them were still at level 0 (2 cm
+    # rises) and 4 % beyond level 1, and the composite teacher fell on every level-1 (5 cm) flight.
+    # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
+    # climbs to the levels it falls on about half the time, whatever it was told to walk.
+    level_rule: str = "survival"
     # Gain curriculum: joint PD gains blend from the robot's hold gains (blend 1: it stands with zero
     # action) to the policy gains (blend 0) as the fall rate drops, so PPO learns balance from a
     # stable start instead of from a collapse; the blend is a privileged observation.
@@ -236,6 +246,8 @@ class KuavoLocoEnv(VecEnv):
             self.backend = EmulatorDriveBackend(variants, self.num_envs, cfg.decimation)
         else:
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
+        if cfg.level_rule not in LEVEL_RULES:
+            raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength
@@ -528,9 +540,13 @@ class KuavoLocoEnv(VecEnv):
         if len(done_ids) == 0:
             return
         cfg = self.cfg
-        walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
-        up = walked > cfg.terrain.tile_length * 0.5
-        down = walked < 0.25 * self.commands[done_ids, 0] * cfg.episode_s
+        if cfg.level_rule == "survival":
+            down = self._terminated[done_ids]
+            up = ~down
+        else:
+            walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
+            up = walked > cfg.terrain.tile_length * 0.5
+            down = walked < 0.25 * self.commands[done_ids, 0] * cfg.episode_s
         lvl = self.level[done_ids] + up.astype(int) - (down & ~up).astype(int)
         self.level[done_ids] = np.clip(lvl, 0, cfg.terrain.levels - 1)
         self._fall_history.extend(self._terminated[done_ids].tolist())

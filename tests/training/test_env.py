@@ -123,3 +123,26 @@ def test_command_curriculum_widens_once_per_window_on_good_tracking():
         assert e.vx_max == pytest.approx(start + 0.05)  # one step per window, not per call
     finally:
         e.close()
+
+
+@pytest.mark.parametrize("rule", ["survival", "distance"])
+def test_terrain_curriculum_promotes_by_its_rule(rule):
+    """Survival: a robot that lived its episode out goes up, one that fell down, however far it walked;
+    distance (legged_gym's): up after half a tile, down after under a quarter of the commanded distance."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=4, episode_s=1.0, terrain=TerrainConfig(levels=2), nthread=1, level_rule=rule))
+    try:
+        ids = np.arange(4)
+        e.level[:] = 0
+        e.base_pos[:, :2] = e.spawn_xy  # nobody moved
+        e.commands[:, 0] = 0.5
+        e._terminated = np.array([True, False, True, False])  # every other episode ended in a fall
+        e._update_curriculum(ids)
+        e._update_curriculum(ids)
+        if rule == "survival":
+            np.testing.assert_array_equal(e.level, [0, 1, 0, 1])  # capped at level 1 of 2
+        else:
+            assert (e.level == 0).all()  # standing still is no progress, fall or not
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="level_rule must be one of"):
+        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, level_rule="height"))
