@@ -92,7 +92,8 @@ class EnvConfig:
     # walk 4 m from their spawn: at teacher iteration 890, 74 % of them were still at level 0 (2 cm
     # rises) and 4 % beyond level 1, and the composite teacher fell on every level-1 (5 cm) flight.
     # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
-    # climbs to the levels it falls on about half the time, whatever it was told to walk.
+    # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
+    # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
     level_rule: str = "survival"
     # Gain curriculum: joint PD gains blend from the robot's hold gains (blend 1: it stands with zero
     # action) to the policy gains (blend 0) as the fall rate drops, so PPO learns balance from a
