@@ -185,7 +185,7 @@ class Run:
             self.extero_final = self.final_extero_report()
             self.emulator_final = self.emulator_report()
             loop.request("damp", "shutdown")
-            await asyncio.sleep(0.1)
+            await self.hold(0.1)
             loop.stop()
             if self.lockstep is not None:
                 self.lockstep.stop()
@@ -195,6 +195,13 @@ class Run:
             teleop.stop()
             self.teleop_session.close()
             self.close_io(parts)
+
+    async def hold(self, seconds: float, wall_limit_s: float = 2.0) -> None:
+        """Let ``seconds`` of the run's clock pass (the shutdown damp's ticks): on simulated time a wall-clock
+        sleep would let as much simulated time pass as the machine's speed allows (0.3-0.5 s on a fast box)."""
+        until, give_up = self.clock.now() + seconds, time.monotonic() + wall_limit_s
+        while self.clock.now() < until and time.monotonic() < give_up:  # a stopped clock must not hang the exit
+            await asyncio.sleep(0.005)
 
     def open_sim(self, policy):
         """The emulator child (or --connect) and the sim-side sources; sets ``link`` and ``gt``."""
