@@ -30,6 +30,9 @@ from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS, env_config, train_config
 
 
+_TEACHER = _Path(__file__).resolve().parents[1] / "training" / "checkpoints" / "teacher_cpu" / "latest.pt"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--envs", type=int, default=PRESETS["cpu"]["env"]["num_envs"])
@@ -93,15 +96,16 @@ def main() -> None:
 def student_figures(num_envs: int) -> dict[str, float]:
     """The Stage 1 collection step and the two update times, with a random-weight teacher of the cpu
     preset's size (a timing fixture: the cost does not depend on the weights)."""
-    from dataclasses import replace
 
     from policy.networks import StudentNet
     from training.distill import AggregatedDataset, student_forward
-    from training.nav_env import KuavoNavEnv, NavConfig
-    from training.student import stage2_config
+    from training.composite_teacher import TeacherCheckpoint
+    from training.nav_env import KuavoNavEnv
+    from training.student import nav_config, stage2_config
 
-    cfg = NavConfig()
-    cfg.env = replace(cfg.env, num_envs=num_envs)
+    # the cpu preset's grid (obstacle and detour rows, a layout each); the committed checkpoint only sets the
+    # physics the teacher was trained with (residual reference, gain blend), the timing fixture stays random
+    cfg = nav_config("cpu", TeacherCheckpoint.read(_TEACHER), num_envs=num_envs)
     env = KuavoNavEnv(cfg)
     teacher = OnPolicyRunner(env, copy.deepcopy(train_config("cpu", amp=False)), log_dir=None, device="cpu").alg.actor
     env.teacher = teacher
