@@ -96,10 +96,9 @@ def main() -> None:
 def student_figures(num_envs: int) -> dict[str, float]:
     """The Stage 1 collection step and the two update times, with a random-weight teacher of the cpu
     preset's size (a timing fixture: the cost does not depend on the weights)."""
-
     from policy.networks import StudentNet
-    from training.distill import AggregatedDataset, student_forward
     from training.composite_teacher import TeacherCheckpoint
+    from training.distill import AggregatedDataset, student_forward
     from training.nav_env import KuavoNavEnv
     from training.student import nav_config, stage2_config
 
