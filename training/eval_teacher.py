@@ -20,26 +20,27 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
+from sim_hw.scenes import Scene, build_scene
 from training.composite_teacher import TeacherCheckpoint
 from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config
 from training.terrain import TERRAIN_TYPES, level_params
 
 ROBOTS = ("randomised", "nominal")
-_PLATFORM_BACK_X = -1.0  # the down tiles' start platforms begin 1 m behind the start (sim_hw.scenes)
 
 
-def off_the_edge(kind: str, xy: np.ndarray, params: dict) -> np.ndarray:
+def off_the_edge(kind: str, xy: np.ndarray, tile: Scene) -> np.ndarray:
     """Whether falls at tile-frame positions ``xy`` (N, 2; the start at the origin, +x ahead) lie beside the
-    feature (wider than its half-width ``params["width"]``) or behind a down tile's start platform: where
-    a turning robot walks off a raised tile rather than over the stairs or the ramp. Stepping off is the
-    beam's own test, and flat ground has no edge."""
+    tile's feature or behind a down tile's start platform, by the tile scene's own boxes: where a turning
+    robot walks off a raised tile rather than over the stairs or the ramp. Stepping off is the beam's own
+    test, and flat ground has no edge."""
     xy = np.atleast_2d(xy)
-    if kind in ("flat", "beam"):
+    if kind in ("flat", "beam") or not tile.boxes:
         return np.zeros(len(xy), dtype=bool)
-    off = np.abs(xy[:, 1]) > params["width"] / 2
-    if kind.endswith("_down"):
-        off |= xy[:, 0] < _PLATFORM_BACK_X
+    half_width = max(abs(b.center[1]) + b.half_size[1] for b in tile.boxes)
+    off = np.abs(xy[:, 1]) > half_width
+    if kind.endswith("_down"):  # the platform the robot starts on is the rearmost box
+        off |= xy[:, 0] < min(b.center[0] - b.half_size[0] for b in tile.boxes)
     return off
 
 
@@ -100,8 +101,9 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
                          "falls_off_the_edge": int(off_the_edge(kind, fall_xy[fell] - env.terrain.origins[lvl, 0],
-                                                                level_params(kind, lvl, cfg.terrain.levels,
-                                                                             cfg.terrain.tile_width)).sum()),
+                                                                build_scene(kind, **level_params(
+                                                                    kind, lvl, cfg.terrain.levels,
+                                                                    cfg.terrain.tile_width))).sum()),
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
     return results

@@ -313,12 +313,15 @@ def test_eval_scores_the_composite_teacher_on_the_same_scenes(teacher_ckpt):
 
 
 def test_falls_beside_or_behind_a_raised_tile_count_as_off_its_edge():
+    from sim_hw.scenes import build_scene
     from training.eval_teacher import off_the_edge
 
     xy = np.array([[2.0, 0.0], [2.0, 1.9], [0.5, -1.9], [-1.2, 0.0], [0.3, 0.2]])  # a 3.6 m wide tile
-    np.testing.assert_array_equal(off_the_edge("stairs_down", xy, {"width": 3.6}), [0, 1, 1, 1, 0])
-    np.testing.assert_array_equal(off_the_edge("slope_up", xy, {"width": 3.6}), [0, 1, 1, 0, 0])
-    assert not off_the_edge("beam", xy, {"width": 0.5}).any() and not off_the_edge("flat", xy, {}).any()
+    tile = {k: build_scene(k, width=3.6) for k in ("stairs_down", "slope_up")}  # the down platform from x = -1 m
+    np.testing.assert_array_equal(off_the_edge("stairs_down", xy, tile["stairs_down"]), [0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(off_the_edge("slope_up", xy, tile["slope_up"]), [0, 1, 1, 0, 0])
+    assert not off_the_edge("beam", xy, build_scene("beam", width=0.5)).any()
+    assert not off_the_edge("flat", xy, build_scene("flat")).any()
 
 
 def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
