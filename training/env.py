@@ -95,6 +95,9 @@ class EnvConfig:
     # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
     # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
     level_rule: str = "survival"
+    # Share of the robots on each terrain type (terrain.types order; None: equal shares). Robots keep
+    # their type for the whole run, so the shares say where the policy gets its practice.
+    type_weights: tuple[float, ...] | None = None
     # Gain curriculum: joint PD gains blend from the robot's hold gains (blend 1: it stands with zero
     # action) to the policy gains (blend 0) as the fall rate drops, so PPO learns balance from a
     # stable start instead of from a collapse; the blend is a privileged observation.
@@ -249,6 +252,7 @@ class KuavoLocoEnv(VecEnv):
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
+        self._type_p = self._type_shares(cfg)
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength
@@ -296,6 +300,17 @@ class KuavoLocoEnv(VecEnv):
             _vec3("push_torque", "xz"),
         ]
 
+    @staticmethod
+    def _type_shares(cfg: EnvConfig) -> np.ndarray:
+        n = len(cfg.terrain.types)
+        if cfg.type_weights is None:
+            return np.full(n, 1.0 / n)
+        w = np.asarray(cfg.type_weights, dtype=float)
+        if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+            raise ValueError(f"type_weights must be {n} finite weights >= 0 with a positive sum (one per terrain "
+                             f"type {cfg.terrain.types}), got {cfg.type_weights!r}")
+        return w / w.sum()
+
     # --- resets -----------------------------------------------------------------------------
     def _initial_sensors(self) -> np.ndarray:
         return np.zeros((self.num_envs, 1, self.backend.nsensor))
@@ -306,7 +321,7 @@ class KuavoLocoEnv(VecEnv):
         cfg, rng, n = self.cfg, self.rng, len(ids)
         if initial:
             self.level[ids] = rng.integers(0, cfg.max_init_level + 1, n)
-            self.tile_type[ids] = rng.integers(0, len(cfg.terrain.types), n)
+            self.tile_type[ids] = rng.choice(len(cfg.terrain.types), n, p=self._type_p)
         xy = self.terrain.origins[self.level[ids], self.tile_type[ids]] + rng.uniform(-0.3, 0.3, (n, 2))
         yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, n)
         ground = self.terrain.scene.height_at(xy[:, 0], xy[:, 1])

@@ -56,7 +56,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg = env_config(preset, seed + t, nthread)
         # one terrain type per grid (as ``training.evaluate`` does): in the training grid a robot that
         # wandered sideways off its tile met the 9-10 cm side edges of the neighbouring stairs and ramps
-        cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0,
+        cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0, type_weights=None,
                       terrain=replace(cfg.terrain, types=(kind,)),
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
                       dr=replace(cfg.dr, push_interval_s=1e9, variants=1 if robot == "nominal" else cfg.dr.variants))
@@ -97,13 +97,13 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                 if done.all():
                     break
         env.close()
+        tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
-                         "falls_off_the_edge": int(off_the_edge(kind, fall_xy[fell] - env.terrain.origins[lvl, 0],
-                                                                build_scene(kind, **level_params(
-                                                                    kind, lvl, cfg.terrain.levels,
-                                                                    cfg.terrain.tile_width))).sum()),
+                         "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **level_params(
+                             kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width))).sum()),
+                         "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
     return results
@@ -126,6 +126,7 @@ def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out
     table = format_table(results)
     print(table)
     out = out or checkpoint.with_name("eval_teacher.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"checkpoint": str(checkpoint), "preset": preset, "seed": seed, "robot": robot,
                                "results": results},
                               indent=2))

@@ -29,8 +29,10 @@ PRESETS: dict[str, dict] = {
         "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
     },
     "cpu": {
+        # from iteration 1101 twice the robots on stairs and 1.5x on slope down and the beam: at 1100 the
+        # teacher fell on 59 / 89 % of straight level-2 flights up / down, and on no flat or slope-up tile
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True, residual_reference=True,
-                    rewards=RewardConfig(tracking_sigma=0.1)),
+                    rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5)),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
         # rate at its 1e-5 floor for most of the first 480 iterations
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
@@ -75,6 +77,10 @@ def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> 
     }
 
 
+def _weights(env: KuavoLocoEnv) -> list[float] | None:
+    return None if env.cfg.type_weights is None else [float(w) for w in env.cfg.type_weights]
+
+
 def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
     tmp = path.with_suffix(".tmp")
     runner.save(str(tmp), infos)
@@ -105,6 +111,11 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         env.set_gain_blend(infos.get("gain_blend", env.gain_blend))
         if len(infos.get("levels", [])) == env.num_envs:
             env.level[:] = infos["levels"]
+            # a robot's level belongs to its terrain type; a checkpoint from before types were saved, or
+            # from other type weights, keeps the freshly drawn types (the curriculum re-levels within episodes)
+            types = infos.get("tile_types")
+            if types is not None and len(types) == env.num_envs and infos.get("type_weights") == _weights(env):
+                env.tile_type[:] = types
     total = iterations if iterations is not None else PRESETS[preset]["iterations"]
     start = runner.current_learning_iteration
     (out / "config.json").write_text(json.dumps({"preset": preset, "seed": seed, "env": asdict(env.cfg),
@@ -118,7 +129,8 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         bar.update(n)
         bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f}")
         atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
-                                   "levels": env.level.tolist(), "gain_blend": env.gain_blend, "wall_s": time.time() - t0,
+                                   "levels": env.level.tolist(), "tile_types": env.tile_type.tolist(),
+                                   "type_weights": _weights(env), "gain_blend": env.gain_blend, "wall_s": time.time() - t0,
                                    "residual_reference": env.cfg.residual_reference})
     bar.close()
     env.close()

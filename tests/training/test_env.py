@@ -99,8 +99,13 @@ def test_smoke_preset_trains_end_to_end(tmp_path):
     ckpt = train_teacher("smoke", tmp_path / "teacher", iterations=2, nthread=1)
     data = torch.load(ckpt, weights_only=False)
     assert data["iter"] >= 1 and "actor_state_dict" in data and "discriminator_state_dict" in str(list(data))
-    ckpt2 = train_teacher("smoke", tmp_path / "teacher", iterations=3, resume=True, nthread=1)
-    assert torch.load(ckpt2, weights_only=False)["iter"] > data["iter"]
+    # another seed draws other terrain types at construction: the checkpoint's must win
+    ckpt2 = train_teacher("smoke", tmp_path / "teacher", iterations=3, resume=True, nthread=1, seed=1)
+    data2 = torch.load(ckpt2, weights_only=False)
+    assert data2["iter"] > data["iter"]
+    # every robot keeps its terrain type (and so the level it reached there) across the resume
+    assert data2["infos"]["tile_types"] == data["infos"]["tile_types"]
+    assert len(data2["infos"]["levels"]) == len(data["infos"]["tile_types"])
 
 
 def test_command_curriculum_widens_once_per_window_on_good_tracking():
@@ -146,3 +151,18 @@ def test_terrain_curriculum_promotes_by_its_rule(rule):
         e.close()
     with pytest.raises(ValueError, match="level_rule must be one of"):
         KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, level_rule="height"))
+
+
+def test_type_weights_place_robots_by_their_shares_and_bad_weights_are_refused():
+    cfg = EnvConfig(num_envs=40, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1,
+                    type_weights=(0.0, 1.0, 3.0, 0.0, 0.0, 0.0))
+    e = KuavoLocoEnv(cfg)
+    try:
+        kinds = {cfg.terrain.types[t] for t in e.tile_type}
+        assert kinds == {"stairs_up", "stairs_down"}
+        assert (e.tile_type == cfg.terrain.types.index("stairs_down")).sum() > 20  # 3 of 4 expected
+    finally:
+        e.close()
+    for bad in [(1.0, 1.0), (1.0, -1.0, 1.0, 1.0, 1.0, 1.0), (0.0,) * 6, (float("nan"),) * 6]:
+        with pytest.raises(ValueError, match="type_weights must be 6 finite weights"):
+            KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, type_weights=bad))
