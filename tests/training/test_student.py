@@ -328,12 +328,13 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     from training.eval_teacher import run
     from training.terrain import TERRAIN_TYPES
 
-    out = tmp_path / "eval_teacher.json"
+    out = tmp_path / "not_yet_made" / "eval_teacher.json"
     results = run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=0.5)
     assert set(results) == set(TERRAIN_TYPES)
     for r in results.values():
         assert 0.0 <= r["fall_rate"] <= 1.0 and r["episodes"] == 2
         assert 0 <= r["falls_off_the_edge"] <= round(r["fall_rate"] * r["episodes"])
+        assert len(r["fall_xy_m"]) == round(r["fall_rate"] * r["episodes"])
         assert r["vx_range"] == [0.2, 0.5] and r["wz_range"] == [-1.0, 1.0]
     with pytest.raises(ValueError, match="vx_max"):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
