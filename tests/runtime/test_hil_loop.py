@@ -14,16 +14,18 @@ from runtime.state_machine import Mode
 def test_boot_standup_and_stand_ten_seconds(hil):
     assert hil.loop.state.mode == Mode.PASSIVE.value
     hil.stand()
-    t0 = time.monotonic()
+    t0, ticks0 = time.monotonic(), hil.loop.state.ticks
     while time.monotonic() - t0 < 10.0:
         assert hil.loop.state.mode == Mode.STAND.value, hil.loop.state.faults
         time.sleep(0.1)
+    window_s, window_ticks = time.monotonic() - t0, hil.loop.state.ticks - ticks0
     status = hil.link.control("status")
     assert status["fallen"] is False and status["harness"] is False
     z = hil.gt.latest()[1][2]
     assert 0.8 < z < 0.9
     s = hil.loop.stats.summary()
-    assert s["ticks"] > 600 and s["lateness_ms"]["p50"] < 1.0
+    # 50 Hz through the ten seconds, with room for one stall of the shared CI box (a late loop skips ticks)
+    assert window_ticks >= 0.9 * 50 * window_s and s["lateness_ms"]["p50"] < 1.0
 
 
 def test_walk_is_refused_without_a_trained_policy(hil, wait_for):
