@@ -85,7 +85,7 @@ def paced_lateness(scene: str, seconds: float, isolation: str | None) -> dict:
     c1, w1 = emu.stats.counters["overruns"], time.monotonic()
     out = {"late_steps_per_s": (c1 - c0) / (w1 - w0), "max_lateness_ms": emu.stats.max_lateness_ms,
            "resyncs": emu.stats.counters["resyncs"],
-           "camera_hz": emu._depth.stats.rate_hz() if emu._depth is not None else 0.0}
+           "camera_hz": emu.camera_stats.rate_hz() if emu.camera_stats is not None else 0.0}
     emu.stop()
     return out
 

@@ -34,7 +34,7 @@ from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
 from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
-from sim_hw.depth_camera import (DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
+from sim_hw.depth_camera import (CameraStats, DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
                                  snapshot_of)
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
@@ -220,6 +220,11 @@ class HardwareEmulator:
                 lambda: snapshot_of(self.sim.data, self.now_ns())), DepthPublisher(s, self.keys), self.cfg.depth)
             self._depth.start()
         log.info("emulator up: scene %s, %s clock, endpoint %s", self.cfg.scene, self.cfg.clock, self.cfg.endpoint)
+
+    @property
+    def camera_stats(self) -> CameraStats | None:
+        """The real-time depth camera thread's rate and error counts (None without one)."""
+        return None if self._depth is None else self._depth.stats
 
     def stop(self) -> None:
         if self._depth is not None:
