@@ -7,7 +7,10 @@ paper's regularisers, the gait priors that make a humanoid gait reachable on a C
 - ``feet_air_time``: reward at touchdown for swings of about the reference step time;
 - ``reference_pose``: closeness of the legs to the planned IK reference gait at this phase and
   command, so forward stepping is the easy direction rather than standing (training.md §9);
-- ``low_speed``: penalty for moving much slower than the command (the standing trap).
+- ``low_speed``: penalty for moving much slower than the command (the standing trap);
+- ``swing_clearance``: a swing foot no lower than the reference's swing height over the highest
+  ground just ahead of it. The reference lifts 8 cm over flat ground; at teacher iteration 1100
+  robots walked their toes into level-2 (8 cm) risers, stood there and fell backwards.
 AMP's style reward is mixed in by the algorithm (``training.amp``), not here.
 """
 from __future__ import annotations
@@ -60,6 +63,18 @@ def _low_speed(e, _t) -> np.ndarray:
     return ((cmd > 0.2) & (e.base_lin_vel[:, 0] < 0.5 * cmd)).astype(float)
 
 
+CLEARANCE_LOOKAHEAD = np.array([0.0, 0.1, 0.2])  # m ahead of the sole centre, along the heading: toe and next tread
+
+
+def _swing_clearance(e, _t) -> np.ndarray:
+    swing = ~e.ref.stance_mask(e.phase) & _moving(e)[:, None]  # (N, 2)
+    heading = np.stack([np.cos(e.yaw), np.sin(e.yaw)], 1)  # (N, 2)
+    ahead = e.feet_pos[:, :, None, :2] + CLEARANCE_LOOKAHEAD[None, None, :, None] * heading[:, None, None, :]
+    ground = e.terrain.scene.walkable.height_at(ahead[..., 0], ahead[..., 1]).max(-1)  # (N, 2)
+    want = ground + e.ref.foot_heights(e.phase, e.commands[:, 0], e.commands[:, 1])
+    return (np.clip(want - e.feet_pos[..., 2], 0.0, 0.2) * swing).sum(1)
+
+
 def _feet_distance(e, _t) -> np.ndarray:
     d = e.feet_pos[:, 0] - e.feet_pos[:, 1]
     lateral = -np.sin(e.yaw) * d[:, 0] + np.cos(e.yaw) * d[:, 1]
@@ -91,6 +106,7 @@ _TERMS: dict[str, Callable] = {
     "feet_air_time": _feet_air_time,
     "reference_pose": _reference_pose,
     "low_speed": _low_speed,
+    "swing_clearance": _swing_clearance,
     "feet_distance": _feet_distance,
     "hip_deviation": _hip_deviation,
     "termination": lambda e, t: t.astype(float),
@@ -109,7 +125,7 @@ class RewardConfig:
         "action_rate": -0.005, "action_smoothness": -0.01, "joint_limit": -1.0, "feet_slide": -0.1,
         "contact_force": -0.001,
         "gait_contact": 1.5, "feet_air_time": 4.0, "reference_pose": 2.0, "low_speed": -2.0,
-        "feet_distance": -20.0, "hip_deviation": -2.0,
+        "swing_clearance": -10.0, "feet_distance": -20.0, "hip_deviation": -2.0,
         "termination": -20.0,
     })
     unscaled: frozenset[str] = frozenset({"termination"})

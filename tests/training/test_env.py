@@ -166,3 +166,27 @@ def test_type_weights_place_robots_by_their_shares_and_bad_weights_are_refused()
     for bad in [(1.0, 1.0), (1.0, -1.0, 1.0, 1.0, 1.0, 1.0), (0.0,) * 6, (float("nan"),) * 6]:
         with pytest.raises(ValueError, match="type_weights must be 6 finite weights"):
             KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, type_weights=bad))
+
+
+def test_swing_clearance_asks_a_swing_foot_to_clear_the_riser_ahead_and_nothing_on_flat_ground(env):
+    saved = {k: getattr(env, k).copy() for k in ("phase", "commands", "feet_pos", "yaw")}
+    try:
+        types = env.cfg.terrain.types
+        riser_x, y = env.terrain.origins[1, types.index("stairs_up")] + (1.5, 0.0)  # level 1's first rise
+        rise = float(env.terrain.scene.height_at(riser_x + 0.05, y))
+        flat_x, flat_y = env.terrain.origins[1, types.index("flat")]
+        env.phase[:], env.yaw[:] = 0.25, 0.0  # the left foot is mid-swing, the right one in stance
+        env.commands[:] = (0.5, 0.0)  # vx, wz
+        lift = float(env.ref.foot_heights(env.phase[:1], env.commands[:1, 0], env.commands[:1, 1])[0, 0])
+        env.feet_pos[:] = (flat_x, flat_y, lift)  # both feet at the reference height over flat ground
+        env.feet_pos[0, 0] = (riser_x - 0.1, y, lift)  # env 0: the swing sole 10 cm before the rise
+        env.feet_pos[1, 1] = (riser_x - 0.1, y, 0.0)  # env 1: the stance foot there (no swing, no ask)
+        env.commands[2] = 0.0  # env 2: told to stand, nothing asked
+        env.feet_pos[2, 0] = (riser_x - 0.1, y, lift)
+        value = REWARD_TERMS["swing_clearance"](env, None)
+        assert rise > 0.05
+        assert value[0] == pytest.approx(min(rise, 0.2), abs=1e-6)  # lift over the tread, not over the floor
+        assert value[1] == 0.0 and value[2] == 0.0 and (value[3:] == 0.0).all()
+    finally:
+        for k, v in saved.items():
+            getattr(env, k)[:] = v
