@@ -545,6 +545,13 @@ def _beam(width: float = 0.25, length: float = 4.0, height: float = 0.15, start_
 _OBSTACLES_START, _OBSTACLES_GOAL, _OBSTACLES_CLEARANCE = (0.0, 0.0), (8.0, 0.0), 1.0
 
 
+class _Crowded(ValueError):
+    """One draw of a layout did not fit."""
+
+
+_LAYOUT_ATTEMPTS = 20
+
+
 class _Placer:
     """Rejection sampling of footprint centres on bounding circles: inside the region, >= 1 m from the
     start and the goal, and >= min_gap from every circle placed or reserved before."""
@@ -565,7 +572,7 @@ class _Placer:
                     and all(math.hypot(cx - px, cy - py) - bound - pr >= self.min_gap for px, py, pr in self.placed)):
                 self.reserve(cx, cy, bound)
                 return cx, cy
-        raise ValueError(f"could not place {self.what} in region {self.region} with min_gap={self.min_gap}: "
+        raise _Crowded(f"could not place {self.what} in region {self.region} with min_gap={self.min_gap}: "
                          "use fewer obstacles, a larger region or a smaller gap")
 
 
@@ -590,16 +597,29 @@ def _obstacles(n_boxes: int = 6, n_cylinders: int = 6,
     start and goal. Walls are placed first, then boxes, then cylinders; with no walls a seed gives the
     layout it always gave.
 
-    Placement is rejection sampling on bounding circles, so the gaps hold conservatively."""
+    Placement is rejection sampling on bounding circles, so the gaps hold conservatively. Placing one
+    footprint after another can paint itself into a corner that a fresh draw would not: a layout that
+    does not fit is drawn again (up to ``_LAYOUT_ATTEMPTS`` times, from the seed and the attempt) before
+    the request counts as too dense."""
     _count("n_boxes", n_boxes, 0)
     _count("n_cylinders", n_cylinders, 0)
     _count("n_walls", n_walls, 0)
     _count("seed", seed, 0)
-    xmin, xmax, ymin, ymax = _region(region, min_gap)
-    rng = np.random.default_rng(seed)
-    placer = _Placer(rng, (xmin, xmax, ymin, ymax), min_gap, _OBSTACLES_GOAL,
-                     f"{n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders")
+    region = _region(region, min_gap)
+    for attempt in range(_LAYOUT_ATTEMPTS):
+        try:  # attempt 0 draws from the seed alone: every layout that fitted first time stays as it was
+            rng = np.random.default_rng(seed if attempt == 0 else (seed, attempt))
+            return _obstacle_layout(rng, n_boxes, n_cylinders, region, min_gap, n_walls)
+        except _Crowded as crowded:
+            error = crowded
+    raise ValueError(f"{error} (in {_LAYOUT_ATTEMPTS} layouts)")
 
+
+def _obstacle_layout(rng: np.random.Generator, n_boxes: int, n_cylinders: int,
+                     region: tuple[float, float, float, float], min_gap: float, n_walls: int) -> dict:
+    xmin, xmax, ymin, ymax = region
+    placer = _Placer(rng, region, min_gap, _OBSTACLES_GOAL,
+                     f"{n_walls} walls, {n_boxes} boxes and {n_cylinders} cylinders")
     boxes, cylinders = [], []
     walls = [(float(rng.uniform(0.4, 0.7)), float(rng.uniform(0.1, 0.2)), float(rng.uniform(-math.pi, math.pi)),
               float(rng.uniform(0.8, 1.2))) for _ in range(n_walls)]  # half-length, half-thickness, yaw, height

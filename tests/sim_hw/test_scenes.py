@@ -168,16 +168,42 @@ def test_obstacle_layout_is_seeded_and_respects_gaps():
         for cyl in s.cylinders:
             assert 0.1 <= cyl.radius <= 0.3 and 0.5 <= cyl.height <= 1.2
         assert s.distance_to_obstacles(*s.start[:2]) >= 1.0 and s.distance_to_obstacles(*s.goal[:2]) >= 1.0
+        _assert_inside_and_apart(obs, (1.0, 7.0, -2.5, 2.5), 0.5)
     for seed in range(3):  # a region around start and goal: they are still kept 1 m clear
         s = build_scene("obstacles", seed=seed, n_boxes=8, n_cylinders=8, region=(-2.0, 10.0, -2.0, 2.0), min_gap=0.3)
         assert s.distance_to_obstacles(*s.start[:2]) >= 1.0 and s.distance_to_obstacles(*s.goal[:2]) >= 1.0
-        for o in obs:
-            pts = footprint_points(o)
-            assert (pts[:, 0] >= 1.0).all() and (pts[:, 0] <= 7.0).all()
-            assert (pts[:, 1] >= -2.5).all() and (pts[:, 1] <= 2.5).all()
-            others = custom([p for p in obs if p is not o and isinstance(p, Box)],
-                            [p for p in obs if p is not o and isinstance(p, Cylinder)])
-            assert others.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= 0.5 - 1e-9
+        _assert_inside_and_apart(s.obstacles(), (-2.0, 10.0, -2.0, 2.0), 0.3)
+
+
+def _assert_inside_and_apart(obs, region, gap):
+    xmin, xmax, ymin, ymax = region
+    for o in obs:
+        pts = footprint_points(o)
+        assert (pts[:, 0] >= xmin).all() and (pts[:, 0] <= xmax).all()
+        assert (pts[:, 1] >= ymin).all() and (pts[:, 1] <= ymax).all()
+        others = custom([p for p in obs if p is not o and isinstance(p, Box)],
+                        [p for p in obs if p is not o and isinstance(p, Cylinder)])
+        assert others.distance_to_obstacles(pts[:, 0], pts[:, 1]).min() >= gap - 1e-9
+
+
+def test_a_layout_that_does_not_fit_is_drawn_again_and_one_that_fitted_stays():
+    """Seeds 15 and 16 of the densest navigation tile paint the one-by-one placement into a corner
+    on their first draw; they are drawn again. Every other seed keeps the layout it always had."""
+    from sim_hw.scenes import _Crowded, _obstacle_layout
+
+    dense = dict(n_boxes=3, n_cylinders=4, n_walls=1, region=(1.0, 5.5, -1.7, 1.7), min_gap=0.6)
+    for seed in (14, 15, 16, 17):
+        s = build_scene("obstacles", seed=seed, **dense)
+        assert len(s.obstacles()) == 8
+        _assert_inside_and_apart(s.obstacles(), dense["region"], 0.6)
+        try:
+            first = _obstacle_layout(np.random.default_rng(seed), **dense)
+        except _Crowded:
+            assert seed in (15, 16)
+        else:
+            assert seed not in (15, 16) and tuple(first["boxes"]) == s.boxes
+    with pytest.raises(ValueError, match="could not place 0 walls, 40 boxes and 40 cylinders.*in 20 layouts"):
+        build_scene("obstacles", n_boxes=40, n_cylinders=40)
 
 
 
