@@ -49,6 +49,17 @@ class CommandConfig:
     initial_wz_max: float = 0.5
     standing_fraction: float = 0.1
     resample_s: tuple[float, float] = (4.0, 8.0)
+    # Share of the walking commands that go (nearly) straight, |wz| <= straight_wz: the guidance walks
+    # straight at stairs and ramps, and under uniform turns few robots ever walked up a flight head on.
+    straight_fraction: float = 0.0
+    straight_wz: float = 0.2
+
+    def validate(self) -> None:
+        if not (0.0 <= self.standing_fraction <= 1.0 and 0.0 <= self.straight_fraction <= 1.0):
+            raise ValueError(f"standing_fraction and straight_fraction must be in [0, 1], got "
+                             f"{self.standing_fraction!r}, {self.straight_fraction!r}")
+        if not self.straight_wz > 0.0:
+            raise ValueError(f"straight_wz must be > 0 rad/s, got {self.straight_wz!r}")
 
 
 @dataclass
@@ -253,6 +264,7 @@ class KuavoLocoEnv(VecEnv):
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
         self._type_p = self._type_shares(cfg)
+        cfg.commands.validate()
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength
@@ -348,6 +360,9 @@ class KuavoLocoEnv(VecEnv):
         cfg, rng, n = self.cfg.commands, self.rng, len(ids)
         vx = rng.uniform(cfg.vx[0], self.vx_max, n)
         wz = rng.uniform(-self.wz_max, self.wz_max, n)
+        if cfg.straight_fraction > 0.0:  # drawn only then: the other configurations keep their streams
+            straight = rng.random(n) < cfg.straight_fraction
+            wz[straight] = rng.uniform(-1.0, 1.0, int(straight.sum())) * min(cfg.straight_wz, self.wz_max)
         stand = rng.random(n) < cfg.standing_fraction
         vx[stand] = 0.0
         wz[stand] = 0.0

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from drivers.robot import ROBOT
-from training.env import EnvConfig, KuavoLocoEnv, mirror_augmentation
+from training.env import CommandConfig, EnvConfig, KuavoLocoEnv, mirror_augmentation
 from training.rewards import REWARD_TERMS, RewardConfig
 from training.terrain import TerrainConfig, TerrainGrid
 
@@ -190,3 +190,24 @@ def test_swing_clearance_asks_a_swing_foot_to_clear_the_riser_ahead_and_nothing_
     finally:
         for k, v in saved.items():
             getattr(env, k)[:] = v
+
+
+def test_straight_commands_take_their_share_and_bad_shares_are_refused():
+    def commands(fraction: float) -> np.ndarray:
+        e = KuavoLocoEnv(EnvConfig(num_envs=200, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1,
+                                   commands=CommandConfig(standing_fraction=0.0, straight_fraction=fraction,
+                                                          initial_wz_max=1.0)))
+        try:
+            e._resample_commands(np.arange(200))
+            return e.commands.copy()
+        finally:
+            e.close()
+
+    assert (np.abs(commands(1.0)[:, 1]) <= 0.2).all()
+    share = (np.abs(commands(0.5)[:, 1]) <= 0.2).mean()
+    assert 0.45 < share < 0.75  # half straight, plus the uniform draws that land within 0.2 (a tenth of the rest)
+    assert (np.abs(commands(0.0)[:, 1]) > 0.5).mean() > 0.35  # uniform over +-1
+    for bad in [dict(straight_fraction=1.5), dict(standing_fraction=-0.1), dict(straight_wz=0.0)]:
+        with pytest.raises(ValueError, match="straight_fraction|straight_wz"):
+            KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1,
+                                   commands=CommandConfig(**bad)))
