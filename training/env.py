@@ -313,10 +313,11 @@ class KuavoLocoEnv(VecEnv):
         ]
 
     @staticmethod
-    def _type_shares(cfg: EnvConfig) -> np.ndarray:
+    def _type_shares(cfg: EnvConfig) -> np.ndarray | None:
+        """Each type's share of the robots; None for equal shares (drawn as before weights existed)."""
         n = len(cfg.terrain.types)
         if cfg.type_weights is None:
-            return np.full(n, 1.0 / n)
+            return None
         w = np.asarray(cfg.type_weights, dtype=float)
         if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
             raise ValueError(f"type_weights must be {n} finite weights >= 0 with a positive sum (one per terrain "
@@ -333,7 +334,9 @@ class KuavoLocoEnv(VecEnv):
         cfg, rng, n = self.cfg, self.rng, len(ids)
         if initial:
             self.level[ids] = rng.integers(0, cfg.max_init_level + 1, n)
-            self.tile_type[ids] = rng.choice(len(cfg.terrain.types), n, p=self._type_p)
+            n_types = len(cfg.terrain.types)
+            self.tile_type[ids] = (rng.integers(0, n_types, n) if self._type_p is None
+                                   else rng.choice(n_types, n, p=self._type_p))
         xy = self.terrain.origins[self.level[ids], self.tile_type[ids]] + rng.uniform(-0.3, 0.3, (n, 2))
         yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, n)
         ground = self.terrain.scene.height_at(xy[:, 0], xy[:, 1])
