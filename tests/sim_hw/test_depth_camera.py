@@ -224,7 +224,7 @@ def test_thread_follows_a_scene_swap(wall) -> None:
     """load_scene replaces the MjModel and resets time to 0: frames go on, showing the new scene (no wall)."""
     (model, data), (open_model, _) = wall, _model(wall=False)
     frames: list[DepthFrame] = []
-    t0 = [time.monotonic() - 5.0]
+    t0 = [time.monotonic() - 30.0]  # the old scene's frames are 30 s of sim time in
 
     def get_snapshot() -> Snapshot:
         return snapshot_of(data, time.monotonic_ns())._replace(t=time.monotonic() - t0[0])
@@ -236,7 +236,9 @@ def test_thread_follows_a_scene_swap(wall) -> None:
         assert (frames[-1].depth_m[0] > 0).all()  # the wall fills the top row
         thread.set_model(open_model)
         t0[0] = time.monotonic()  # the emulator's reset: sim time starts again from 0
-        _wait(lambda: (frames[-1].depth_m[0] == 0).all() and frames[-1].sim_time < 1.0)  # the top row sees the sky
+        # the top row sees the sky, in a frame from after the reset: a schedule that did not restart
+        # would give none before sim time passed 30 s again, long after the wait's 10 s
+        _wait(lambda: (frames[-1].depth_m[0] == 0).all() and frames[-1].sim_time < 10.0)
     finally:
         thread.stop()
     assert thread.stats.errors == 0
