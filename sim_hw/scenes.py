@@ -478,17 +478,41 @@ def _flat() -> dict:
     return dict(boxes=(), cylinders=(), goal=(5.0, 0.0, 0.0), extent=(-1.0, 6.0, -2.0, 2.0))
 
 
-def _stairs(step_height: float, step_depth: float, n_steps: int, width: float, start_x: float, up: bool) -> dict:
+def _pyramid(x0: float, width: float, rise: float, depth: float, n: int) -> list[Box]:
+    """A platform n*rise high ending at x0, ringed on every side by n-1 treads down to the ground
+    (legged_gym's pyramid stairs): nested boxes standing on the ground, each ring one tread wider all
+    round and one rise lower. The platform is as wide as the rings leave of ``width`` and reaches as far
+    behind the start (the origin) as to either side of it, so a robot turning off it steps down a flight
+    wherever it goes instead of off a cliff."""
+    run = (n - 1) * depth
+    hp = width / 2 - run
+    if hp < 0.5:
+        raise ValueError(f"a pyramid of {n} steps of {depth} m needs width >= {2 * (0.5 + run):.2f} m, got {width}")
+
+    def ring(name: str, grow: float, z: float) -> Box:
+        xa, xb = -hp - grow, x0 + grow
+        return Box(name, ((xa + xb) / 2, 0.0, z / 2), ((xb - xa) / 2, hp + grow, z / 2))
+
+    return [ring("platform", 0.0, n * rise), *(ring(f"step_{i}", (i + 1) * depth, (n - 1 - i) * rise)
+                                               for i in range(n - 1))]
+
+
+def _stairs(step_height: float, step_depth: float, n_steps: int, width: float, start_x: float, up: bool,
+            pyramid: bool = False) -> dict:
     _positive(step_height=step_height, step_depth=step_depth, width=width)
     _count("n_steps", n_steps, 1)
     _start_x(start_x)
     if step_height > 0.3:
         raise ValueError(f"step_height must be <= 0.3 m, got {step_height}")
-    boxes = _flight("", start_x, 0.0, width, step_height, step_depth, n_steps, 2.0 if up else start_x + 1.0, up)
+    if pyramid:
+        boxes = _pyramid(start_x, width, step_height, step_depth, n_steps)
+    else:
+        boxes = _flight("", start_x, 0.0, width, step_height, step_depth, n_steps, 2.0 if up else start_x + 1.0, up)
     x_end = start_x + (n_steps - 1) * step_depth
     goal_x = x_end + 1.0 if up else x_end + 1.5
+    x_min = min(b.center[0] - b.half_size[0] for b in boxes) - 1.0 if pyramid else -1.0
     return dict(boxes=tuple(boxes), cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(-1.0, x_end + 3.0 if up else goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
+                extent=(x_min, x_end + 3.0 if up else goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
 
 
 def _stairs_up(step_height: float = 0.10, step_depth: float = 0.30, n_steps: int = 6, width: float = 2.0,
@@ -498,9 +522,10 @@ def _stairs_up(step_height: float = 0.10, step_depth: float = 0.30, n_steps: int
 
 
 def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: int = 6, width: float = 2.0,
-                 start_x: float = 1.5) -> dict:
-    """Start on a platform n_steps*step_height high ending at start_x, walk down n_steps drops to the ground."""
-    return _stairs(step_height, step_depth, n_steps, width, start_x, up=False)
+                 start_x: float = 1.5, pyramid: bool = False) -> dict:
+    """Start on a platform n_steps*step_height high ending at start_x, walk down n_steps drops to the ground;
+    ``pyramid``: the same flight down every side of the platform (``_pyramid``), not only ahead."""
+    return _stairs(step_height, step_depth, n_steps, width, start_x, up=False, pyramid=pyramid)
 
 
 def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool) -> dict:

@@ -33,7 +33,9 @@ PRESETS: dict[str, dict] = {
         # teacher fell on 59 / 89 % of straight level-2 flights up / down, and on no flat or slope-up tile
         # from iteration 1301 four in ten walking commands go straight (|wz| <= 0.2): the composite teacher
         # fell on 87.5 % of level-1 flights up, where the guidance walks at the stairs head on
-        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5), amp=True, residual_reference=True,
+        # from iteration 1841 stairs down are pyramids (TerrainConfig.pyramid_stairs)
+        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True), amp=True,
+                    residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
                     commands=CommandConfig(straight_fraction=0.4)),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
@@ -41,7 +43,8 @@ PRESETS: dict[str, dict] = {
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
     },
     "paper": {
-        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10), amp=True, residual_reference=True),
+        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True), amp=True,
+                    residual_reference=True),
         "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
     },
 }

@@ -27,6 +27,11 @@ class TerrainConfig:
     # Obstacle and detour tile (level l, row t) is laid out with seed obstacle_seed + l * len(types) + t:
     # every such row of a grid is a different layout, and evaluation draws from a seed range of its own.
     obstacle_seed: int = 0
+    # Stairs-down tiles as pyramids (flights down every side of the start platform), not one flight ahead
+    # of a platform with drops behind and beside it. Teacher 1840 under the one-flight tiles: 28 of its 33
+    # level-1 falls were robots turning off the platform's edges, and the survival curriculum, demoting
+    # every fall, kept 87 % of the stairs-down robots at levels 0-1 (their flights 2-5 cm) for it.
+    pyramid_stairs: bool = False
 
     def validate(self) -> None:
         unknown = set(self.types) - set(NAV_TERRAIN_TYPES)
@@ -38,12 +43,15 @@ class TerrainConfig:
             raise ValueError(f"obstacle_seed must be an integer >= 0, got {self.obstacle_seed!r}")
 
 
-def level_params(kind: str, level: int, levels: int, tile_width: float, seed: int = 0) -> dict:
-    """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest); ``seed`` lays out clutter."""
+def level_params(kind: str, level: int, levels: int, tile_width: float, seed: int = 0,
+                 pyramid_stairs: bool = False) -> dict:
+    """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest); ``seed`` lays out clutter,
+    ``pyramid_stairs`` builds stairs down as a pyramid (``TerrainConfig.pyramid_stairs``)."""
     d = level / max(1, levels - 1)
     width = tile_width - 0.4
     if kind in ("stairs_up", "stairs_down"):
-        return dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
+        stairs = dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
+        return stairs | {"pyramid": True} if kind == "stairs_down" and pyramid_stairs else stairs
     if kind in ("slope_up", "slope_down"):
         return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level; a wall from halfway
@@ -84,7 +92,7 @@ class TerrainGrid:
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):
                 seed = cfg.obstacle_seed + lvl * len(cfg.types) + t
-                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed))
+                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed, cfg.pyramid_stairs))
                 ox, oy = lvl * cfg.tile_length, t * cfg.tile_width
                 b, c = _moved(sc, ox, oy, f"L{lvl}T{t}_")
                 boxes += b

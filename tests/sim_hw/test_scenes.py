@@ -83,6 +83,25 @@ def test_stairs_down_starts_on_platform():
     assert s.height_at(*s.goal[:2]) == 0.0 and s.goal[0] > 1.5 + 3 * 0.3
 
 
+def test_pyramid_stairs_down_step_down_every_side_and_refuse_a_tile_too_narrow():
+    s = build_scene("stairs_down", step_height=0.08, n_steps=5, width=3.6, pyramid=True)
+    assert s.height_at(*s.start[:2]) == pytest.approx(0.40)
+    treads = (np.arange(4) + 0.5) * 0.3
+    expected = [0.32, 0.24, 0.16, 0.08]
+    np.testing.assert_allclose(s.height_at(1.5 + treads, 0.0), expected, atol=1e-12)  # ahead: the flight
+    np.testing.assert_allclose(s.height_at(-0.6 - treads, 0.0), expected, atol=1e-12)  # behind the start
+    for side in (1.0, -1.0):  # beside it, as wide as the platform leaves of the 3.6 m
+        np.testing.assert_allclose(s.height_at(0.5, side * (0.6 + treads)), expected, atol=1e-12)
+    # nowhere a drop of more than one rise: walk a ring of rays out from the start in every direction
+    angles = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+    r = np.linspace(0.0, 4.0, 801)[:, None]
+    h = s.height_at(r * np.cos(angles), r * np.sin(angles))
+    assert np.abs(np.diff(h, axis=0)).max() == pytest.approx(0.08) and h[-1].max() == 0.0
+    assert s.height_at(*s.goal[:2]) == 0.0
+    with pytest.raises(ValueError, match="pyramid of 5 steps"):
+        build_scene("stairs_down", n_steps=5, width=3.0, pyramid=True)
+
+
 @pytest.mark.parametrize("name", ["stairs_up", "stairs_down"])
 def test_shared_tread_faces_leave_no_hole(name):
     """Exactly on the face two treads share, the surface is one of theirs, never the ground below (a

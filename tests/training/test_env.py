@@ -93,6 +93,20 @@ def test_terrain_grid_origins_sit_on_their_tiles():
     assert g.scene.height_at(x, y) > 0.1  # stairs_down spawns on its platform
 
 
+def test_pyramid_stairs_replace_the_stairs_down_tiles_only_and_ship_in_the_teacher_presets():
+    from training.teacher import PRESETS
+
+    flights, pyramids = (TerrainGrid.build(TerrainConfig(levels=3, pyramid_stairs=p)) for p in (False, True))
+    stairs = flights.cfg.types.index("stairs_down")
+    x, y = flights.origins[2, stairs]
+    behind = np.array([x - 1.65, y])  # behind the start platform: a drop to the ground, or the last tread (level 2)
+    assert flights.scene.height_at(*behind) == 0.0 and pyramids.scene.height_at(*behind) == pytest.approx(0.14)
+    assert np.array_equal(flights.origins, pyramids.origins)
+    same = [b for b in flights.scene.boxes if f"T{stairs}_" not in b.name]
+    assert same == [b for b in pyramids.scene.boxes if f"T{stairs}_" not in b.name]
+    assert all(PRESETS[p]["env"]["terrain"].pyramid_stairs for p in ("cpu", "paper"))
+
+
 def test_smoke_preset_trains_end_to_end(tmp_path):
     from training.teacher import train_teacher
 
