@@ -70,12 +70,21 @@ class DWAConfig:
     clearance_cap: float = 1.0  # clearance beyond this scores the same
     crawl_speed: float = 0.5  # slower commands are scored on the arc they turn onto at this speed
     smooth_sigma: float = 1.0  # σ: Gaussian std over the (v, ω) grid, in samples; 0 disables it
+    # Speed is credited in full while the goal's bearing is within this angle of the heading, then less
+    # with cos(bearing), down to turning_speed from 90° on: a robot facing away from its goal turns
+    # towards it on a tight arc (turning_speed / omega_max radius) instead of looping out at speed.
+    # Without it a robot spawned facing away swept a 2-3 m loop (v·ω <= lateral_accel_max), off the side
+    # of a 3.6 m flight of stairs or up it from the side. Crediting no speed at all stalled the robot
+    # into the turn-in-place fallback, which left 17 % of sandbox runs circling short of the goal.
+    full_speed_bearing: float = math.pi / 4
+    turning_speed: float = 0.3
     goal_tolerance: float = 0.2
     stall_speed: float = 0.06  # best command and current speed both below this: blocked, turn in place
 
     def __post_init__(self) -> None:
         positive = ("v_max", "omega_max", "control_dt", "accel_v", "decel_v", "accel_omega", "horizon",
-                    "rollout_dt", "fov", "fov_range", "clearance_cap", "crawl_speed", "goal_tolerance")
+                    "rollout_dt", "fov", "fov_range", "clearance_cap", "crawl_speed", "goal_tolerance",
+                    "full_speed_bearing", "turning_speed")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -90,6 +99,8 @@ class DWAConfig:
             raise ValueError(f"DWAConfig.lateral_accel_max must be > 0, got {self.lateral_accel_max}")
         if self.n_v < 1 or self.n_omega < 1:
             raise ValueError(f"need n_v, n_omega >= 1, got {self.n_v}, {self.n_omega}")
+        if self.full_speed_bearing >= math.pi / 2:
+            raise ValueError(f"DWAConfig.full_speed_bearing must be < π/2, got {self.full_speed_bearing}")
         if self.fov > _TWO_PI:
             raise ValueError(f"DWAConfig.fov must be <= 2π, got {self.fov}")
 
@@ -207,6 +218,8 @@ class DWA:
         reach = d_goal / (2.0 * bearing.sin().abs()).clamp(min=1e-6)
         v_use = torch.minimum(torch.minimum(d_goal / cfg.horizon, cfg.omega_max * reach),
                               torch.sqrt(cfg.lateral_accel_max * reach))
+        facing = (bearing.cos() / math.cos(cfg.full_speed_bearing)).clamp(0.0, 1.0)
+        v_use = torch.minimum(v_use, (cfg.v_max * facing).clamp(min=cfg.turning_speed))
         velocity = torch.minimum(v, v_use[:, None]) / cfg.v_max
         score = cfg.alpha * heading + cfg.beta * clearance + cfg.gamma * velocity
         score = self._smooth(torch.where(admissible, score, 0.0), n)

@@ -288,6 +288,31 @@ def test_open_space_drives_toward_the_goal():
     assert abs(float(pose[0, 1])) < 1e-3 and abs(float(pose[0, 2])) < 1e-3
 
 
+def test_a_robot_facing_away_from_its_goal_turns_on_a_tight_arc():
+    """Goal 5 m ahead, robot facing it at 180° / 145° / 115° off: it turns back within ~1.4 m of the line
+    to the goal (the speed term alone swept a 3 m loop out at 180°) and still gets there."""
+    yaw = torch.tensor([math.pi - 0.01, 2.5, 2.0])
+    n = len(yaw)
+    pose = torch.zeros(n, 3)
+    pose[:, 2] = yaw
+    goal, vel, dwa = torch.tensor([[5.0, 0.0]]).expand(n, 2), torch.zeros(n, 2), DWA(CFG)
+    lateral, reached = torch.zeros(n), torch.zeros(n, dtype=torch.bool)
+    for _ in range(150):
+        v, w = dwa(pose, vel, goal, torch.zeros(n, 0, 3), torch.zeros(n, 0, dtype=torch.bool))
+        vel = vel + (torch.stack([v, w], 1) - vel) * 0.5  # the sandbox's tracking lag at 10 Hz
+        pose = dwa.rollout(pose, vel[:, 0], vel[:, 1])[:, 1]
+        lateral = torch.maximum(lateral, pose[:, 1].abs())
+        reached |= torch.hypot(goal[:, 0] - pose[:, 0], goal[:, 1] - pose[:, 1]) < REACH
+    assert bool(reached.all()) and float(lateral.max()) < 1.5, lateral
+
+
+def test_bad_speed_credit_settings_are_refused():
+    with pytest.raises(ValueError, match="full_speed_bearing"):
+        DWAConfig(full_speed_bearing=math.pi / 2)
+    with pytest.raises(ValueError, match="turning_speed"):
+        DWAConfig(turning_speed=0.0)
+
+
 def test_float64_and_cuda():
     pose, goal, obs, mask = _open_space(2)
     v, w = DWA(CFG)(pose.double(), torch.zeros(2, 2, dtype=torch.float64), goal.double(), obs.double(), mask)
