@@ -76,7 +76,8 @@ class DomainRandConfig:
     push_velocity: float = 0.4  # m/s, max base velocity change of a push
 
 
-LEVEL_RULES = ("distance", "survival")
+LEVEL_RULES = ("distance", "survival", "progress")
+PROGRESS_WINDOW_STEPS = 50  # path length is summed over 1 s chords: the stride's sway mostly cancels out
 
 
 @dataclass
@@ -105,7 +106,16 @@ class EnvConfig:
     # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
     # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
     # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
+    # "progress": up after an episode without a fall that walked >= progress_up of its commanded path
+    # (the commanded forward speed integrated over the episode; the path summed over 1 s chords), down
+    # after a fall or < progress_down of it; episodes commanded under 1 m move only down, on a fall.
+    # Under "survival" teacher 1840 had learnt to stop at the features: walking straight at 0.6 m/s for
+    # 10 s on level-1 tiles it fell on none, and on none of 20 climbed the first 5 cm riser (it walked
+    # 1.1-2.0 m of the 6 m), stalled halfway up the ramp, and half of it stopped at the stairs-down edge;
+    # on flat ground it walked 4.2-5.8 m. Standing at a riser never falls, so survival promoted it.
     level_rule: str = "survival"
+    progress_up: float = 0.7
+    progress_down: float = 0.4
     # Share of the robots on each terrain type (terrain.types order; None: equal shares). Robots keep
     # their type for the whole run, so the shares say where the policy gets its practice.
     type_weights: tuple[float, ...] | None = None
@@ -214,6 +224,9 @@ class KuavoLocoEnv(VecEnv):
         self.level = np.zeros(n, dtype=np.int64)
         self.tile_type = np.zeros(n, dtype=np.int64)
         self.spawn_xy = np.zeros((n, 2))
+        self.path_m = np.zeros(n)  # walked this episode, in PROGRESS_WINDOW_STEPS chords
+        self.commanded_m = np.zeros(n)  # commanded forward speed integrated over this episode
+        self._chord_xy = np.zeros((n, 2))
         self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
         self._fall_history: list[bool] = []
@@ -263,6 +276,8 @@ class KuavoLocoEnv(VecEnv):
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
+        if not 0.0 < cfg.progress_down < cfg.progress_up <= 1.5:
+            raise ValueError(f"need 0 < progress_down < progress_up <= 1.5, got {cfg.progress_down}, {cfg.progress_up}")
         self._type_p = self._type_shares(cfg)
         cfg.commands.validate()
         self.layout = self.backend.layout
@@ -344,7 +359,8 @@ class KuavoLocoEnv(VecEnv):
             qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01)
             self.state[i] = 0.0
             self.state[i, self.layout.qpos] = qpos
-        self.spawn_xy[ids] = xy
+        self.spawn_xy[ids] = self._chord_xy[ids] = xy
+        self.path_m[ids] = self.commanded_m[ids] = 0.0
         variants = rng.integers(0, cfg.dr.variants, n)
         self.backend.set_variants(ids, variants)
         self.latency[ids] = rng.integers(cfg.dr.latency_steps[0], cfg.dr.latency_steps[1] + 1, n)
@@ -397,6 +413,7 @@ class KuavoLocoEnv(VecEnv):
         self.state[:] = states[:, -1]
         self._compute_state_views(states, sensors)
         self.episode_length_buf += 1
+        self._track_progress()
         self._advance_phase()
         rewards, terminated = self._rewards()
         self._terminated = terminated
@@ -412,6 +429,17 @@ class KuavoLocoEnv(VecEnv):
             self._refresh_views(done_ids)
         self.obs = self._observations()
         return self.obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
+
+    def _track_progress(self) -> None:
+        self.commanded_m += self.commands[:, 0] * self.cfg.policy_dt
+        due = self.episode_length_buf.numpy() % PROGRESS_WINDOW_STEPS == 0
+        xy = self.base_pos[due, :2]
+        self.path_m[due] += np.linalg.norm(xy - self._chord_xy[due], axis=1)
+        self._chord_xy[due] = xy
+
+    def _walked(self, ids: np.ndarray) -> np.ndarray:
+        """Path walked this episode, the chord since the last full one included."""
+        return self.path_m[ids] + np.linalg.norm(self.base_pos[ids, :2] - self._chord_xy[ids], axis=1)
 
     def episode_limit(self) -> np.ndarray | int:
         """Policy steps after which each env times out."""
@@ -563,6 +591,9 @@ class KuavoLocoEnv(VecEnv):
             log["Curriculum/command_tracking"] = self.command_tracking
             log["Curriculum/wz_max"] = self.wz_max
             log["Curriculum/mean_level"] = float(self.level.mean())
+            walked = done_ids[self.commanded_m[done_ids] >= 1.0]
+            if len(walked):
+                log["Curriculum/progress"] = float(np.mean(self._walked(walked) / self.commanded_m[walked]))
             log["Curriculum/gain_blend"] = self.gain_blend
         moving = self.commands[:, 0] > 0.1
         if moving.any():
@@ -577,6 +608,12 @@ class KuavoLocoEnv(VecEnv):
         if cfg.level_rule == "survival":
             down = self._terminated[done_ids]
             up = ~down
+        elif cfg.level_rule == "progress":
+            fell, commanded = self._terminated[done_ids], self.commanded_m[done_ids]
+            walking = commanded >= 1.0
+            ratio = self._walked(done_ids) / np.maximum(commanded, 1e-6)
+            up = ~fell & walking & (ratio >= cfg.progress_up)
+            down = fell | (walking & (ratio < cfg.progress_down))
         else:
             walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
             up = walked > cfg.terrain.tile_length * 0.5

@@ -43,6 +43,7 @@ from training.nav_rewards import NAV_REWARD_TERMS, NavRewardConfig
 from training.terrain import NAV_TERRAIN_TYPES, TerrainConfig
 
 LEVEL_SAMPLING = ("curriculum", "uniform")
+LANDING_TYPES = ("stairs_up", "slope_up")  # tiles whose feature ends on a raised landing (NavConfig.landing_goal_x)
 TeacherFn = Callable[[TensorDict], torch.Tensor]  # teacher observation group -> teacher (residual) actions
 
 
@@ -52,6 +53,11 @@ class NavConfig:
         num_envs=128, amp=False, residual_reference=True, terrain=TerrainConfig(types=NAV_TERRAIN_TYPES, levels=3)))
     goal_ahead: tuple[float, float] = (4.5, 6.5)  # m along the tile
     goal_lateral: float = 1.0  # m, half-range
+    # On tiles that end on a raised landing the goal is drawn on it instead: the tile scene's own goal
+    # +- this along x (the landing is 2 m long). With goal_ahead's 4.5-6.5 m, nine in ten level-1 stairs-up
+    # goals lay past the landing's end, so "stairs up" meant climbing and then stepping off a 25 cm drop:
+    # the composite teacher reached 12.5 % of them, though it falls on 1 % of level-1 flights up.
+    landing_goal_x: float = 0.5
     spawn_yaw: float = math.pi  # rad, half-range of the initial heading (the paper: random headings)
     guidance_every: int = 5  # DWA at 10 Hz
     depth_every: int = 5  # depth refresh at 10 Hz
@@ -153,6 +159,8 @@ class KuavoNavEnv(KuavoLocoEnv):
         self._obs_calls = 0
         self._depth = None
         cfg.rewards.validate(NAV_REWARD_TERMS)
+        if not 0.0 <= cfg.landing_goal_x < 1.0:
+            raise ValueError(f"landing_goal_x must be in [0, 1) m (the landing is 2 m long), got {cfg.landing_goal_x}")
         if cfg.levels not in LEVEL_SAMPLING:
             raise ValueError(f"levels must be one of {LEVEL_SAMPLING}, not {cfg.levels!r}")
         if (cfg.env.gait_period, cfg.env.policy_dt) != (contract.gait_period_s, contract.dt):
@@ -200,7 +208,13 @@ class KuavoNavEnv(KuavoLocoEnv):
             return
         cfg, rng, k = self.nav, self.rng, len(ids)
         origin = self.terrain.origins[self.level[ids], self.tile_type[ids]]
-        goal_xy = origin + np.stack([rng.uniform(*cfg.goal_ahead, k), rng.uniform(-cfg.goal_lateral, cfg.goal_lateral, k)], 1)
+        u = rng.uniform(0.0, 1.0, k)  # where along its range each goal lies
+        ahead = cfg.goal_ahead[0] + u * (cfg.goal_ahead[1] - cfg.goal_ahead[0])
+        goal_xy = origin + np.stack([ahead, rng.uniform(-cfg.goal_lateral, cfg.goal_lateral, k)], 1)
+        landing = np.isin(np.asarray(self.cfg.terrain.types)[self.tile_type[ids]], LANDING_TYPES)
+        if landing.any():
+            on_landing = self.terrain.goals[self.level[ids], self.tile_type[ids]][landing, 0]
+            goal_xy[landing, 0] = on_landing + (2.0 * u[landing] - 1.0) * cfg.landing_goal_x
         self.goal[ids] = np.concatenate([goal_xy, rng.uniform(-math.pi, math.pi, (k, 1))], 1)
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
         budget = self.contract.default_time_budget(dist)

@@ -81,6 +81,7 @@ class TerrainGrid:
     cfg: TerrainConfig
     scene: Scene
     origins: np.ndarray  # (levels, types, 2) spawn xy of each tile
+    goals: np.ndarray  # (levels, types, 2) each tile scene's own goal xy (on an up tile's landing, say)
     heights: HeightGrid
 
     @classmethod
@@ -89,6 +90,7 @@ class TerrainGrid:
         boxes: list[Box] = []
         cyls: list[Cylinder] = []
         origins = np.zeros((cfg.levels, len(cfg.types), 2))
+        goals = np.zeros_like(origins)
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):
                 seed = cfg.obstacle_seed + lvl * len(cfg.types) + t
@@ -98,8 +100,9 @@ class TerrainGrid:
                 boxes += b
                 cyls += c
                 origins[lvl, t] = (ox + sc.start[0], oy + sc.start[1])
+                goals[lvl, t] = (ox + sc.goal[0], oy + sc.goal[1])
         x_max = cfg.levels * cfg.tile_length + 2.0
         y_max = len(cfg.types) * cfg.tile_width
         scene = Scene("terrain_grid", tuple(boxes), tuple(cyls), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
                       (-2.0, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__})
-        return cls(cfg, scene, origins, scene.height_grid(cfg.grid_resolution, margin=2.0))
+        return cls(cfg, scene, origins, goals, scene.height_grid(cfg.grid_resolution, margin=2.0))

@@ -167,6 +167,34 @@ def test_terrain_curriculum_promotes_by_its_rule(rule):
         KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, level_rule="height"))
 
 
+def test_progress_rule_promotes_robots_that_walk_their_commanded_path_and_demotes_those_that_stop():
+    """Robot 0 is carried along +x at its commanded 0.5 m/s, robot 1 stands at its spawn while told to walk,
+    robot 2 walks but falls, robot 3 was told to stand: up, down, down, unchanged."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=4, episode_s=4.0, terrain=TerrainConfig(levels=3), nthread=1,
+                               level_rule="progress"))
+    try:
+        ids = np.arange(4)
+        e.level[:] = 1
+        e.commands[:] = [[0.5, 0.0], [0.5, 0.0], [0.5, 0.0], [0.0, 0.0]]
+        start = e.spawn_xy.copy()
+        for k in range(1, 201):  # 4 s at 50 Hz, the path summed the way step() does
+            e.episode_length_buf[:] = k
+            e.base_pos[:, :2] = start
+            e.base_pos[[0, 2], 0] += 0.5 * k * e.cfg.policy_dt
+            e.base_pos[:, 1] += 0.01 * (-1) ** k  # a sway that must not count as walking
+            e._track_progress()
+        np.testing.assert_allclose(e.commanded_m, [2.0, 2.0, 2.0, 0.0])
+        np.testing.assert_allclose(e._walked(ids)[[0, 2]], 2.0, atol=0.01)
+        assert e._walked(ids)[1] < 0.1
+        e._terminated = np.array([False, False, True, False])
+        e._update_curriculum(ids)
+        np.testing.assert_array_equal(e.level, [2, 0, 0, 1])
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="progress_down < progress_up"):
+        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, progress_down=0.8))
+
+
 def test_type_weights_place_robots_by_their_shares_and_bad_weights_are_refused():
     cfg = EnvConfig(num_envs=40, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1,
                     type_weights=(0.0, 1.0, 3.0, 0.0, 0.0, 0.0))

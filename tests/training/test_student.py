@@ -121,6 +121,30 @@ def test_uniform_levels_keep_every_difficulty_in_the_data_whatever_the_student_d
         KuavoNavEnv(replace(cfg, levels="random"))
 
 
+def test_goals_on_up_tiles_lie_on_their_landing_and_elsewhere_as_before():
+    types = ("stairs_up", "slope_up", "flat", "stairs_down")
+    cfg = NavConfig(levels="uniform")
+    cfg.env = replace(cfg.env, num_envs=200, nthread=1, terrain=TerrainConfig(types=types, levels=3))
+    env = KuavoNavEnv(cfg)
+    try:
+        ahead = env.goal[:, 0] - env.terrain.origins[env.level, env.tile_type][:, 0]
+        kind = np.asarray(types)[env.tile_type]
+        up = np.isin(kind, ("stairs_up", "slope_up"))
+        landing = env.terrain.goals[env.level, env.tile_type][:, 0] - env.terrain.origins[env.level, env.tile_type][:, 0]
+        assert up.sum() > 50 and (~up).sum() > 50
+        assert np.all(np.abs(ahead[up] - landing[up]) <= cfg.landing_goal_x)  # on the landing's middle metre
+        ground = env.terrain.scene.height_at(env.goal[:, 0], env.goal[:, 1])
+        top = env.terrain.scene.height_at(*env.terrain.goals[env.level, env.tile_type].T)
+        raised = up & (env.level > 0)
+        np.testing.assert_allclose(ground[raised], top[raised], atol=1e-9)  # as high as the landing's goal
+        assert np.all(ground[raised] > 0.04)
+        assert np.all((ahead[~up] >= cfg.goal_ahead[0]) & (ahead[~up] <= cfg.goal_ahead[1]))
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="landing_goal_x"):
+        KuavoNavEnv(replace(cfg, landing_goal_x=1.0))
+
+
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
     """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
     step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
@@ -336,6 +360,7 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
         assert 0 <= r["falls_off_the_edge"] <= round(r["fall_rate"] * r["episodes"])
         assert len(r["fall_xy_m"]) == round(r["fall_rate"] * r["episodes"])
         assert r["vx_range"] == [0.2, 0.5] and r["wz_range"] == [-1.0, 1.0]
+        assert 0.0 <= r["progress"] < 2.0 and 0.0 <= r["crossed"] <= 1.0
     with pytest.raises(ValueError, match="vx_max"):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
     assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
