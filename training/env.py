@@ -77,7 +77,6 @@ class DomainRandConfig:
 
 
 LEVEL_RULES = ("distance", "survival", "progress")
-PROGRESS_WINDOW_STEPS = 50  # path length is summed over 1 s chords: the stride's sway mostly cancels out
 
 
 @dataclass
@@ -106,15 +105,15 @@ class EnvConfig:
     # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
     # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
     # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
-    # "progress": up after an episode without a fall that walked >= progress_up of its commanded path
-    # (the commanded forward speed integrated over the episode; the path summed over 1 s chords), down
-    # after a fall or < progress_down of it; episodes commanded under 1 m move only down, on a fall.
+    # "progress": up after an episode without a fall that got as far along its tile as the tile's goal
+    # (past the stairs, ramp or beam), down after a fall or after walking forward less than
+    # progress_down of the commanded path (episodes commanded 1 m or more). Forward: each step's
+    # displacement along the robot's heading, so stepping in place or sideways along a riser is no progress.
     # Under "survival" teacher 1840 had learnt to stop at the features: walking straight at 0.6 m/s for
     # 10 s on level-1 tiles it fell on none, and on none of 20 climbed the first 5 cm riser (it walked
     # 1.1-2.0 m of the 6 m), stalled halfway up the ramp, and half of it stopped at the stairs-down edge;
     # on flat ground it walked 4.2-5.8 m. Standing at a riser never falls, so survival promoted it.
     level_rule: str = "survival"
-    progress_up: float = 0.7
     progress_down: float = 0.4
     # Share of the robots on each terrain type (terrain.types order; None: equal shares). Robots keep
     # their type for the whole run, so the shares say where the policy gets its practice.
@@ -224,9 +223,10 @@ class KuavoLocoEnv(VecEnv):
         self.level = np.zeros(n, dtype=np.int64)
         self.tile_type = np.zeros(n, dtype=np.int64)
         self.spawn_xy = np.zeros((n, 2))
-        self.path_m = np.zeros(n)  # walked this episode, in PROGRESS_WINDOW_STEPS chords
+        self.forward_m = np.zeros(n)  # walked this episode along the heading
         self.commanded_m = np.zeros(n)  # commanded forward speed integrated over this episode
-        self._chord_xy = np.zeros((n, 2))
+        self.ahead_m = np.zeros(n)  # furthest this episode along the tile (+x) from its start
+        self._last_xy = np.zeros((n, 2))
         self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
         self._fall_history: list[bool] = []
@@ -276,8 +276,8 @@ class KuavoLocoEnv(VecEnv):
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
-        if not 0.0 < cfg.progress_down < cfg.progress_up <= 1.5:
-            raise ValueError(f"need 0 < progress_down < progress_up <= 1.5, got {cfg.progress_down}, {cfg.progress_up}")
+        if not 0.0 < cfg.progress_down < 1.0:
+            raise ValueError(f"progress_down must be in (0, 1), got {cfg.progress_down}")
         self._type_p = self._type_shares(cfg)
         cfg.commands.validate()
         self.layout = self.backend.layout
@@ -359,8 +359,9 @@ class KuavoLocoEnv(VecEnv):
             qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01)
             self.state[i] = 0.0
             self.state[i, self.layout.qpos] = qpos
-        self.spawn_xy[ids] = self._chord_xy[ids] = xy
-        self.path_m[ids] = self.commanded_m[ids] = 0.0
+        self.spawn_xy[ids] = self._last_xy[ids] = xy
+        self.forward_m[ids] = self.commanded_m[ids] = 0.0
+        self.ahead_m[ids] = -np.inf
         variants = rng.integers(0, cfg.dr.variants, n)
         self.backend.set_variants(ids, variants)
         self.latency[ids] = rng.integers(cfg.dr.latency_steps[0], cfg.dr.latency_steps[1] + 1, n)
@@ -431,15 +432,18 @@ class KuavoLocoEnv(VecEnv):
         return self.obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
 
     def _track_progress(self) -> None:
+        xy = self.base_pos[:, :2]
+        step = xy - self._last_xy
+        self.forward_m += step[:, 0] * np.cos(self.yaw) + step[:, 1] * np.sin(self.yaw)
         self.commanded_m += self.commands[:, 0] * self.cfg.policy_dt
-        due = self.episode_length_buf.numpy() % PROGRESS_WINDOW_STEPS == 0
-        xy = self.base_pos[due, :2]
-        self.path_m[due] += np.linalg.norm(xy - self._chord_xy[due], axis=1)
-        self._chord_xy[due] = xy
+        origin = self.terrain.origins[self.level, self.tile_type]
+        self.ahead_m = np.maximum(self.ahead_m, xy[:, 0] - origin[:, 0])
+        self._last_xy[:] = xy
 
-    def _walked(self, ids: np.ndarray) -> np.ndarray:
-        """Path walked this episode, the chord since the last full one included."""
-        return self.path_m[ids] + np.linalg.norm(self.base_pos[ids, :2] - self._chord_xy[ids], axis=1)
+    def crossed(self, ids: np.ndarray) -> np.ndarray:
+        """Whether these robots got as far along their tile as its goal (past its feature) this episode."""
+        lvl, typ = self.level[ids], self.tile_type[ids]
+        return self.ahead_m[ids] >= self.terrain.goals[lvl, typ, 0] - self.terrain.origins[lvl, typ, 0]
 
     def episode_limit(self) -> np.ndarray | int:
         """Policy steps after which each env times out."""
@@ -593,7 +597,8 @@ class KuavoLocoEnv(VecEnv):
             log["Curriculum/mean_level"] = float(self.level.mean())
             walked = done_ids[self.commanded_m[done_ids] >= 1.0]
             if len(walked):
-                log["Curriculum/progress"] = float(np.mean(self._walked(walked) / self.commanded_m[walked]))
+                log["Curriculum/progress"] = float(np.mean(self.forward_m[walked] / self.commanded_m[walked]))
+                log["Curriculum/crossed"] = float(np.mean(self.crossed(walked)))
             log["Curriculum/gain_blend"] = self.gain_blend
         moving = self.commands[:, 0] > 0.1
         if moving.any():
@@ -610,10 +615,9 @@ class KuavoLocoEnv(VecEnv):
             up = ~down
         elif cfg.level_rule == "progress":
             fell, commanded = self._terminated[done_ids], self.commanded_m[done_ids]
-            walking = commanded >= 1.0
-            ratio = self._walked(done_ids) / np.maximum(commanded, 1e-6)
-            up = ~fell & walking & (ratio >= cfg.progress_up)
-            down = fell | (walking & (ratio < cfg.progress_down))
+            stalled = (commanded >= 1.0) & (self.forward_m[done_ids] < cfg.progress_down * commanded)
+            up = ~fell & self.crossed(done_ids)
+            down = fell | stalled
         else:
             walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
             up = walked > cfg.terrain.tile_length * 0.5

@@ -6,8 +6,8 @@ Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, 
 [-1, 1] rad/s), or up to ``vx_max``/``wz_max`` (the range the command curriculum has reached, say).
 ``robot``: "randomised" draws training's domain-randomised variants (friction down to 0.4, +5 kg,
 gains +-15 %; a different draw per terrain), "nominal" is the robot description as it is (actuator
-latency still 0-20 ms). Besides falls it reports how far the robots walked: ``progress`` (the walked
-share of the commanded path) and ``crossed`` (the share that got as far along the tile as its goal,
+latency still 0-20 ms). Besides falls it reports how far the robots walked: ``progress`` (the share of the
+commanded path walked forward, along the heading) and ``crossed`` (the share that got as far along the tile as its goal,
 past the stairs, ramp or beam), since a robot that stops in front of a riser never falls. Prints a table
 and writes JSON next to the checkpoint.
 """
@@ -81,14 +81,14 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         fell = np.zeros(episodes, dtype=bool)
         done = np.zeros(episodes, dtype=bool)
         fall_xy = np.zeros((episodes, 2))
-        walked, commanded, x_max = np.zeros(episodes), np.zeros(episodes), np.full(episodes, -np.inf)
+        walked, commanded, crossed = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes, dtype=bool)
         vx_err, wz_err = [[] for _ in range(episodes)], [[] for _ in range(episodes)]
         with torch.inference_mode():
             for _ in range(env.max_episode_length):
                 before = env.base_pos[:, :2].copy()  # a step is reset by the time it returns
                 live = ~done
-                walked[live], commanded[live] = env._walked(np.flatnonzero(live)), env.commanded_m[live]
-                x_max[live] = np.maximum(x_max[live], before[live, 0])
+                walked[live], commanded[live] = env.forward_m[live], env.commanded_m[live]
+                crossed[live] = env.crossed(np.flatnonzero(live))
                 obs, _, dones, extras = env.step(policy(obs))
                 err_v = np.abs(env.base_lin_vel[:, 0] - env.commands[:, 0])
                 err_w = np.abs(env.base_ang_vel[:, 2] - env.commands[:, 1])
@@ -104,14 +104,13 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                     break
         env.close()
         tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
-        goal_x = env.terrain.goals[lvl, 0, 0]
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
-                         # walked / commanded path, and the share that got as far as the tile's goal (past
-                         # the feature): a robot that stops in front of a riser never falls
+                         # forward walked / commanded path, and the share that got as far as the tile's
+                         # goal (past the feature): a robot that stops in front of a riser never falls
                          "progress": float(np.mean(walked / np.maximum(commanded, 1e-6))),
-                         "crossed": float(np.mean(x_max >= goal_x)),
+                         "crossed": float(np.mean(crossed)),
                          "pyramid": kind == "stairs_down" and cfg.terrain.pyramid_stairs,
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **level_params(
                              kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,

@@ -167,32 +167,38 @@ def test_terrain_curriculum_promotes_by_its_rule(rule):
         KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, level_rule="height"))
 
 
-def test_progress_rule_promotes_robots_that_walk_their_commanded_path_and_demotes_those_that_stop():
-    """Robot 0 is carried along +x at its commanded 0.5 m/s, robot 1 stands at its spawn while told to walk,
-    robot 2 walks but falls, robot 3 was told to stand: up, down, down, unchanged."""
-    e = KuavoLocoEnv(EnvConfig(num_envs=4, episode_s=4.0, terrain=TerrainConfig(levels=3), nthread=1,
-                               level_rule="progress"))
+def test_progress_rule_promotes_robots_past_their_tiles_feature_and_demotes_those_that_stop():
+    """Four robots told to walk at 0.5 m/s for 4 s on a stairs-up tile: robot 0 walks over the flight to the
+    tile's goal, robot 1 steps in place and sideways at the first riser, robot 2 walks but falls, robot 3
+    walks 2 m over flat ground short of the goal: up, down, down, unchanged. Robot 4 was told to stand."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=5, episode_s=8.0, terrain=TerrainConfig(types=("stairs_up",), levels=3),
+                               nthread=1, level_rule="progress"))
     try:
-        ids = np.arange(4)
+        ids = np.arange(5)
         e.level[:] = 1
-        e.commands[:] = [[0.5, 0.0], [0.5, 0.0], [0.5, 0.0], [0.0, 0.0]]
-        start = e.spawn_xy.copy()
-        for k in range(1, 201):  # 4 s at 50 Hz, the path summed the way step() does
-            e.episode_length_buf[:] = k
+        e.tile_type[:] = 0
+        e._reset_envs(ids)
+        e.commands[:] = [[1.0, 0.0]] * 4 + [[0.0, 0.0]]
+        e.yaw[:] = 0.0
+        start = e._last_xy[:] = e.terrain.origins[1, 0]  # the tile's start (spawns scatter +-0.3 m about it)
+        goal_ahead = e.terrain.goals[1, 0, 0] - e.terrain.origins[1, 0, 0]
+        for k in range(1, 201):  # 4 s at 50 Hz
             e.base_pos[:, :2] = start
-            e.base_pos[[0, 2], 0] += 0.5 * k * e.cfg.policy_dt
-            e.base_pos[:, 1] += 0.01 * (-1) ** k  # a sway that must not count as walking
+            e.base_pos[[0, 2], 0] += (goal_ahead + 0.1) * k / 200  # over the flight to the goal
+            e.base_pos[1, 0] += 1.4 + 0.05 * (-1) ** k  # at the riser, rocking on the spot
+            e.base_pos[1, 1] += 0.5 * k / 200  # and shuffling along it
+            e.base_pos[3, 0] += 2.0 * k / 200
             e._track_progress()
-        np.testing.assert_allclose(e.commanded_m, [2.0, 2.0, 2.0, 0.0])
-        np.testing.assert_allclose(e._walked(ids)[[0, 2]], 2.0, atol=0.01)
-        assert e._walked(ids)[1] < 0.1
-        e._terminated = np.array([False, False, True, False])
+        np.testing.assert_allclose(e.commanded_m, [4.0] * 4 + [0.0])
+        assert e.forward_m[1] < 1.6 and e.forward_m[3] == pytest.approx(2.0)
+        np.testing.assert_array_equal(e.crossed(ids), [True, False, True, False, False])
+        e._terminated = np.array([False, False, True, False, False])
         e._update_curriculum(ids)
-        np.testing.assert_array_equal(e.level, [2, 0, 0, 1])
+        np.testing.assert_array_equal(e.level, [2, 0, 0, 1, 1])
     finally:
         e.close()
-    with pytest.raises(ValueError, match="progress_down < progress_up"):
-        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, progress_down=0.8))
+    with pytest.raises(ValueError, match="progress_down"):
+        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, progress_down=1.2))
 
 
 def test_type_weights_place_robots_by_their_shares_and_bad_weights_are_refused():
