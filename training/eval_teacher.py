@@ -7,8 +7,8 @@ Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, 
 ``robot``: "randomised" draws training's domain-randomised variants (friction down to 0.4, +5 kg,
 gains +-15 %; a different draw per terrain), "nominal" is the robot description as it is (actuator
 latency still 0-20 ms). Besides falls it reports how far the robots walked: ``progress`` (the share of the
-commanded path walked forward, along the heading) and ``crossed`` (the share that got as far along the tile as its goal,
-past the stairs, ramp or beam), since a robot that stops in front of a riser never falls. Prints a table
+commanded path walked forward, along the heading) and ``crossed`` (of the robots commanded a metre or more
+past the tile's goal, the share that got as far along the tile as the goal, past the stairs, ramp or beam), since a robot that stops in front of a riser never falls. Prints a table
 and writes JSON next to the checkpoint.
 """
 from __future__ import annotations
@@ -104,13 +104,16 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                     break
         env.close()
         tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
+        # crossed counts the robots whose commands alone would carry them a metre past the goal's line
+        far = commanded >= env.terrain.goals[lvl, 0, 0] - env.terrain.origins[lvl, 0, 0] + 1.0
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
                          # forward walked / commanded path, and the share that got as far as the tile's
                          # goal (past the feature): a robot that stops in front of a riser never falls
                          "progress": float(np.mean(walked / np.maximum(commanded, 1e-6))),
-                         "crossed": float(np.mean(crossed)),
+                         "crossed": float(np.mean(crossed[far])) if far.any() else float("nan"),
+                         "crossed_of": int(far.sum()),
                          "pyramid": kind == "stairs_down" and cfg.terrain.pyramid_stairs,
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **level_params(
                              kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
@@ -128,7 +131,7 @@ def format_table(results: dict) -> str:
         cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
         rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r['robot']} | {cmd} | "
                     f"{100 * r['fall_rate']:.1f} % | {r['falls_off_the_edge']} | {100 * r['progress']:.0f} % "
-                    f"| {100 * r['crossed']:.0f} % | {r['vx_error_mps']:.3f} "
+                    f"| {100 * r['crossed']:.0f} % of {r['crossed_of']} | {r['vx_error_mps']:.3f} "
                     f"| {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 

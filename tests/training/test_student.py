@@ -360,7 +360,8 @@ def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
         assert 0 <= r["falls_off_the_edge"] <= round(r["fall_rate"] * r["episodes"])
         assert len(r["fall_xy_m"]) == round(r["fall_rate"] * r["episodes"])
         assert r["vx_range"] == [0.2, 0.5] and r["wz_range"] == [-1.0, 1.0]
-        assert abs(r["progress"]) < 2.0 and 0.0 <= r["crossed"] <= 1.0  # backwards is negative progress
+        assert abs(r["progress"]) < 2.0 and 0 <= r["crossed_of"] <= 2  # backwards is negative progress
+        assert 0.0 <= r["crossed"] <= 1.0 if r["crossed_of"] else math.isnan(r["crossed"])
     with pytest.raises(ValueError, match="vx_max"):
         run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=out, vx_max=3.0)
     assert json.loads(out.read_text())["results"]["flat"]["episodes"] == 2
