@@ -226,6 +226,7 @@ class KuavoLocoEnv(VecEnv):
         self.forward_m = np.zeros(n)  # walked this episode along the heading
         self.commanded_m = np.zeros(n)  # commanded forward speed integrated over this episode
         self.ahead_m = np.zeros(n)  # furthest this episode along the tile (+x) from its start
+        self.goal_ahead_m = np.zeros(n)  # how far along it the tile's goal lies
         self._last_xy = np.zeros((n, 2))
         self.vx_max, self.wz_max = cfg.commands.initial_vx_max, cfg.commands.initial_wz_max
         self.episode_sums = {k: np.zeros(n) for k in cfg.rewards.weights}
@@ -362,6 +363,8 @@ class KuavoLocoEnv(VecEnv):
         self.spawn_xy[ids] = self._last_xy[ids] = xy
         self.forward_m[ids] = self.commanded_m[ids] = 0.0
         self.ahead_m[ids] = -np.inf
+        lvl, typ = self.level[ids], self.tile_type[ids]
+        self.goal_ahead_m[ids] = self.terrain.goals[lvl, typ, 0] - self.terrain.origins[lvl, typ, 0]
         variants = rng.integers(0, cfg.dr.variants, n)
         self.backend.set_variants(ids, variants)
         self.latency[ids] = rng.integers(cfg.dr.latency_steps[0], cfg.dr.latency_steps[1] + 1, n)
@@ -442,8 +445,7 @@ class KuavoLocoEnv(VecEnv):
 
     def crossed(self, ids: np.ndarray) -> np.ndarray:
         """Whether these robots got as far along their tile as its goal (past its feature) this episode."""
-        lvl, typ = self.level[ids], self.tile_type[ids]
-        return self.ahead_m[ids] >= self.terrain.goals[lvl, typ, 0] - self.terrain.origins[lvl, typ, 0]
+        return self.ahead_m[ids] >= self.goal_ahead_m[ids]
 
     def episode_limit(self) -> np.ndarray | int:
         """Policy steps after which each env times out."""
