@@ -18,6 +18,7 @@ Every term has a sagittal mirror (a permutation and signs), which ``mirror_obser
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -106,15 +107,15 @@ class EnvConfig:
     # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
     # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
     # "progress": up after an episode without a fall that got as far along its tile as the tile's goal
-    # (past the stairs, ramp or beam), down after a fall or after walking forward less than
-    # progress_down of the commanded path (episodes commanded 1 m or more). Forward: each step's
-    # displacement along the robot's heading, so stepping in place or sideways along a riser is no progress.
+    # (past the stairs, ramp or beam); down after a fall, or after an episode whose commands would have
+    # carried it a metre past the goal without turning it more than 45° (the commanded forward speed and
+    # yaw rate integrated) and that did not get there. Walked distance alone does not tell a stuck robot:
+    # at the first riser teacher 1840 turned and walked along it (81 % of its commanded path forward).
     # Under "survival" teacher 1840 had learnt to stop at the features: walking straight at 0.6 m/s for
     # 10 s on level-1 tiles it fell on none, and on none of 20 climbed the first 5 cm riser (it walked
     # 1.1-2.0 m of the 6 m), stalled halfway up the ramp, and half of it stopped at the stairs-down edge;
     # on flat ground it walked 4.2-5.8 m. Standing at a riser never falls, so survival promoted it.
     level_rule: str = "survival"
-    progress_down: float = 0.4
     # Share of the robots on each terrain type (terrain.types order; None: equal shares). Robots keep
     # their type for the whole run, so the shares say where the policy gets its practice.
     type_weights: tuple[float, ...] | None = None
@@ -225,6 +226,8 @@ class KuavoLocoEnv(VecEnv):
         self.spawn_xy = np.zeros((n, 2))
         self.forward_m = np.zeros(n)  # walked this episode along the heading
         self.commanded_m = np.zeros(n)  # commanded forward speed integrated over this episode
+        self.commanded_turn = np.zeros(n)  # commanded yaw rate integrated over this episode
+        self.max_turn = np.zeros(n)  # the largest |commanded_turn| this episode
         self.ahead_m = np.zeros(n)  # furthest this episode along the tile (+x) from its start
         self.goal_ahead_m = np.zeros(n)  # how far along it the tile's goal lies
         self._last_xy = np.zeros((n, 2))
@@ -277,8 +280,6 @@ class KuavoLocoEnv(VecEnv):
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
-        if not 0.0 < cfg.progress_down < 1.0:
-            raise ValueError(f"progress_down must be in (0, 1), got {cfg.progress_down}")
         self._type_p = self._type_shares(cfg)
         cfg.commands.validate()
         self.layout = self.backend.layout
@@ -361,7 +362,7 @@ class KuavoLocoEnv(VecEnv):
             self.state[i] = 0.0
             self.state[i, self.layout.qpos] = qpos
         self.spawn_xy[ids] = self._last_xy[ids] = xy
-        self.forward_m[ids] = self.commanded_m[ids] = 0.0
+        self.forward_m[ids] = self.commanded_m[ids] = self.commanded_turn[ids] = self.max_turn[ids] = 0.0
         self.ahead_m[ids] = -np.inf
         lvl, typ = self.level[ids], self.tile_type[ids]
         self.goal_ahead_m[ids] = self.terrain.goals[lvl, typ, 0] - self.terrain.origins[lvl, typ, 0]
@@ -439,6 +440,8 @@ class KuavoLocoEnv(VecEnv):
         step = xy - self._last_xy
         self.forward_m += step[:, 0] * np.cos(self.yaw) + step[:, 1] * np.sin(self.yaw)
         self.commanded_m += self.commands[:, 0] * self.cfg.policy_dt
+        self.commanded_turn += self.commands[:, 1] * self.cfg.policy_dt
+        self.max_turn = np.maximum(self.max_turn, np.abs(self.commanded_turn))
         origin = self.terrain.origins[self.level, self.tile_type]
         self.ahead_m = np.maximum(self.ahead_m, xy[:, 0] - origin[:, 0])
         self._last_xy[:] = xy
@@ -616,10 +619,10 @@ class KuavoLocoEnv(VecEnv):
             down = self._terminated[done_ids]
             up = ~down
         elif cfg.level_rule == "progress":
-            fell, commanded = self._terminated[done_ids], self.commanded_m[done_ids]
-            stalled = (commanded >= 1.0) & (self.forward_m[done_ids] < cfg.progress_down * commanded)
-            up = ~fell & self.crossed(done_ids)
-            down = fell | stalled
+            fell, crossed = self._terminated[done_ids], self.crossed(done_ids)
+            sent = (self.commanded_m[done_ids] >= self.goal_ahead_m[done_ids] + 1.0) & (self.max_turn[done_ids] <= math.pi / 4)
+            up = ~fell & crossed
+            down = fell | (sent & ~crossed)
         else:
             walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
             up = walked > cfg.terrain.tile_length * 0.5

@@ -34,7 +34,8 @@ PRESETS: dict[str, dict] = {
         # from iteration 1301 four in ten walking commands go straight (|wz| <= 0.2): the composite teacher
         # fell on 87.5 % of level-1 flights up, where the guidance walks at the stairs head on
         # from iteration 1841 stairs down are pyramids (TerrainConfig.pyramid_stairs); from 1931 the terrain
-        # level follows the walked share of the commanded path (level_rule "progress", see EnvConfig)
+        # level follows getting past the features (level_rule "progress", see EnvConfig; its demotion of
+        # robots sent straight at a feature that did not get past it from 2291)
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True), amp=True,
                     residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),

@@ -167,10 +167,10 @@ def test_terrain_curriculum_promotes_by_its_rule(rule):
         KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, level_rule="height"))
 
 
-def test_progress_rule_promotes_robots_past_their_tiles_feature_and_demotes_those_that_stop():
-    """Four robots told to walk at 0.5 m/s for 4 s on a stairs-up tile: robot 0 walks over the flight to the
-    tile's goal, robot 1 steps in place and sideways at the first riser, robot 2 walks but falls, robot 3
-    walks 2 m over flat ground short of the goal: up, down, down, unchanged. Robot 4 was told to stand."""
+def test_progress_rule_promotes_robots_past_their_tiles_feature_and_demotes_those_sent_there_that_stop():
+    """Robots told to walk straight at 1 m/s for 6 s on a stairs-up tile (its goal 3.7 m ahead): robot 0 walks over the flight to the
+    tile's goal, robot 1 stops at the first riser and walks along it, robot 2 walks but falls: up, down, down.
+    Robot 3 stops too but was told to turn, robot 4 to stand: neither is judged, both stay."""
     e = KuavoLocoEnv(EnvConfig(num_envs=5, episode_s=8.0, terrain=TerrainConfig(types=("stairs_up",), levels=3),
                                nthread=1, level_rule="progress"))
     try:
@@ -178,27 +178,23 @@ def test_progress_rule_promotes_robots_past_their_tiles_feature_and_demotes_thos
         e.level[:] = 1
         e.tile_type[:] = 0
         e._reset_envs(ids)
-        e.commands[:] = [[1.0, 0.0]] * 4 + [[0.0, 0.0]]
-        e.yaw[:] = 0.0
+        e.commands[:] = [[1.0, 0.0]] * 3 + [[1.0, 0.5], [0.0, 0.0]]
         start = e._last_xy[:] = e.terrain.origins[1, 0]  # the tile's start (spawns scatter +-0.3 m about it)
         goal_ahead = e.terrain.goals[1, 0, 0] - e.terrain.origins[1, 0, 0]
-        for k in range(1, 201):  # 4 s at 50 Hz
+        for k in range(1, 301):  # 6 s at 50 Hz
             e.base_pos[:, :2] = start
-            e.base_pos[[0, 2], 0] += (goal_ahead + 0.1) * k / 200  # over the flight to the goal
-            e.base_pos[1, 0] += 1.4 + 0.05 * (-1) ** k  # at the riser, rocking on the spot
-            e.base_pos[1, 1] += 0.5 * k / 200  # and shuffling along it
-            e.base_pos[3, 0] += 2.0 * k / 200
+            e.base_pos[[0, 2], 0] += (goal_ahead + 0.1) * k / 300  # over the flight to the goal
+            e.base_pos[[1, 3], 0] += 1.3
+            e.base_pos[1, 1] += 1.5 * k / 300  # along the riser
             e._track_progress()
-        np.testing.assert_allclose(e.commanded_m, [4.0] * 4 + [0.0])
-        assert e.forward_m[1] < 1.6 and e.forward_m[3] == pytest.approx(2.0)
+        np.testing.assert_allclose(e.commanded_m, [6.0] * 4 + [0.0])
+        np.testing.assert_allclose(e.max_turn, [0.0] * 3 + [3.0, 0.0])
         np.testing.assert_array_equal(e.crossed(ids), [True, False, True, False, False])
         e._terminated = np.array([False, False, True, False, False])
         e._update_curriculum(ids)
         np.testing.assert_array_equal(e.level, [2, 0, 0, 1, 1])
     finally:
         e.close()
-    with pytest.raises(ValueError, match="progress_down"):
-        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, progress_down=1.2))
 
 
 def test_type_weights_place_robots_by_their_shares_and_bad_weights_are_refused():
