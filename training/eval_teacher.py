@@ -6,10 +6,11 @@ Commands are drawn once per episode from the full ranges (vx in [0.2, 1.0] m/s, 
 [-1, 1] rad/s), or up to ``vx_max``/``wz_max`` (the range the command curriculum has reached, say).
 ``robot``: "randomised" draws training's domain-randomised variants (friction down to 0.4, +5 kg,
 gains +-15 %; a different draw per terrain), "nominal" is the robot description as it is (actuator
-latency still 0-20 ms). Besides falls it reports how far the robots walked: ``progress`` (the share of the
-commanded path walked forward, along the heading) and ``crossed`` (of the robots commanded a metre or more
-past the tile's goal, the share that got as far along the tile as the goal, past the stairs, ramp or beam), since a robot that stops in front of a riser never falls. Prints a table
-and writes JSON next to the checkpoint.
+latency still 0-20 ms). Besides falls it reports how far the robots walked, since a robot that stops in
+front of a riser never falls: ``progress`` (the share of the commanded path walked forward, along the
+heading) and ``crossed`` (of the robots commanded a metre or more past the tile's goal, the share that
+got as far along the tile as the goal, past the stairs, ramp or beam). Prints a table and writes JSON
+next to the checkpoint.
 """
 from __future__ import annotations
 
@@ -82,13 +83,14 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         done = np.zeros(episodes, dtype=bool)
         fall_xy = np.zeros((episodes, 2))
         walked, commanded, crossed = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes, dtype=bool)
+        goal_ahead = np.zeros(episodes)
         vx_err, wz_err = [[] for _ in range(episodes)], [[] for _ in range(episodes)]
         with torch.inference_mode():
             for _ in range(env.max_episode_length):
                 before = env.base_pos[:, :2].copy()  # a step is reset by the time it returns
                 live = ~done
                 walked[live], commanded[live] = env.forward_m[live], env.commanded_m[live]
-                crossed[live] = env.crossed(np.flatnonzero(live))
+                crossed[live], goal_ahead[live] = env.crossed(np.flatnonzero(live)), env.goal_ahead_m[live]
                 obs, _, dones, extras = env.step(policy(obs))
                 err_v = np.abs(env.base_lin_vel[:, 0] - env.commands[:, 0])
                 err_w = np.abs(env.base_ang_vel[:, 2] - env.commands[:, 1])
@@ -105,7 +107,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         env.close()
         tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
         # crossed counts the robots whose commands alone would carry them a metre past the goal's line
-        far = commanded >= env.terrain.goals[lvl, 0, 0] - env.terrain.origins[lvl, 0, 0] + 1.0
+        far = commanded >= goal_ahead + 1.0
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
