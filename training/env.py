@@ -54,6 +54,12 @@ class CommandConfig:
     # straight at stairs and ramps, and under uniform turns few robots ever walked up a flight head on.
     straight_fraction: float = 0.0
     straight_wz: float = 0.2
+    # Heading hold (legged_gym's heading commands), 1/s: a walking robot's yaw-rate command gains
+    # heading_gain x (the heading its drawn yaw rate would have reached - its heading), within wz. With
+    # open-loop rates a turn off the command cost only the seconds of turning: teacher 2400, sent
+    # straight at level-1 stairs, turned at the first riser and walked along it (24 of 40 robots,
+    # 1.5-4.7 m sideways). Held, a robot turned away is told to turn back for as long as it is away.
+    heading_gain: float = 0.0
 
     def validate(self) -> None:
         if not (0.0 <= self.standing_fraction <= 1.0 and 0.0 <= self.straight_fraction <= 1.0):
@@ -61,6 +67,8 @@ class CommandConfig:
                              f"{self.standing_fraction!r}, {self.straight_fraction!r}")
         if not self.straight_wz > 0.0:
             raise ValueError(f"straight_wz must be > 0 rad/s, got {self.straight_wz!r}")
+        if not self.heading_gain >= 0.0:
+            raise ValueError(f"heading_gain must be >= 0 1/s, got {self.heading_gain!r}")
 
 
 @dataclass
@@ -214,6 +222,9 @@ class KuavoLocoEnv(VecEnv):
         self.targets = np.tile(r.default_q, (n, 1))
         self.prev_qd = np.zeros((n, r.num_joints))
         self.commands = np.zeros((n, 2))
+        self.heading_target = np.zeros(n)  # where the drawn yaw rate has turned the heading (heading hold)
+        self.heading_correction = np.zeros(n)  # the hold's share of commands[:, 1]
+        self._heading_unset = np.ones(n, dtype=bool)  # drawn since the last hold: target from the next heading
         self.cmd_timer = np.zeros(n)
         self.phase = np.zeros(n)
         self.air_time = np.zeros((n, 2))
@@ -391,7 +402,25 @@ class KuavoLocoEnv(VecEnv):
         vx[stand] = 0.0
         wz[stand] = 0.0
         self.commands[ids] = np.stack([vx, wz], 1)
+        self.heading_correction[ids] = 0.0
+        self._heading_unset[ids] = True
         self.cmd_timer[ids] = rng.uniform(*cfg.resample_s, n)
+
+    def _hold_heading(self) -> None:
+        """Add the heading hold (``CommandConfig.heading_gain``) to the walking robots' yaw-rate commands,
+        once per policy step after resets, so the observation shows the command the reward checks."""
+        gain = self.cfg.commands.heading_gain
+        if gain <= 0.0:
+            return
+        drawn = self.commands[:, 1] - self.heading_correction
+        new = self._heading_unset
+        self.heading_target = np.where(new, self.yaw, self.heading_target + drawn * self.cfg.policy_dt)
+        self._heading_unset[:] = False
+        error = np.angle(np.exp(1j * (self.heading_target - self.yaw)))
+        held = np.clip(drawn + gain * error, *self.cfg.commands.wz)
+        walking = (self.commands[:, 0] != 0.0) | (drawn != 0.0)  # standing draws are exactly (0, 0)
+        self.heading_correction = np.where(walking, held - drawn, 0.0)
+        self.commands[:, 1] = drawn + self.heading_correction
 
     # --- stepping ---------------------------------------------------------------------------
     def get_observations(self) -> TensorDict:
@@ -432,6 +461,7 @@ class KuavoLocoEnv(VecEnv):
         self._reset_envs(done_ids)
         if len(done_ids):
             self._refresh_views(done_ids)
+        self._hold_heading()
         self.obs = self._observations()
         return self.obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
 
@@ -440,7 +470,7 @@ class KuavoLocoEnv(VecEnv):
         step = xy - self._last_xy
         self.forward_m += step[:, 0] * np.cos(self.yaw) + step[:, 1] * np.sin(self.yaw)
         self.commanded_m += self.commands[:, 0] * self.cfg.policy_dt
-        self.commanded_turn += self.commands[:, 1] * self.cfg.policy_dt
+        self.commanded_turn += (self.commands[:, 1] - self.heading_correction) * self.cfg.policy_dt  # as drawn
         self.max_turn = np.maximum(self.max_turn, np.abs(self.commanded_turn))
         origin = self.terrain.origins[self.level, self.tile_type]
         self.ahead_m = np.maximum(self.ahead_m, xy[:, 0] - origin[:, 0])

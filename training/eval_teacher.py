@@ -68,7 +68,8 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         if not (0.2 < vx_hi <= cfg.commands.vx[1] and 0 < wz_hi <= cfg.commands.wz[1]):
             raise ValueError(f"vx_max must be in (0.2, {cfg.commands.vx[1]}] and wz_max in (0, {cfg.commands.wz[1]}]")
         cfg.commands = replace(cfg.commands, initial_vx_max=vx_hi, initial_wz_max=wz_hi, resample_s=(1e9, 1e9),
-                               standing_fraction=0.0, straight_fraction=0.0, vx=(0.2, vx_hi), wz=(-wz_hi, wz_hi))
+                               standing_fraction=0.0, straight_fraction=0.0, vx=(0.2, vx_hi), wz=(-wz_hi, wz_hi),
+                               heading_gain=0.0)  # open-loop rates, as the guidance gives them
         env = KuavoLocoEnv(cfg)
         env.tile_type[:] = 0
         lvl = min(level, cfg.terrain.levels - 1)

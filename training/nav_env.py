@@ -228,6 +228,9 @@ class KuavoNavEnv(KuavoLocoEnv):
     def _resample_commands(self, ids: np.ndarray) -> None:
         self.cmd_timer[ids] = np.inf  # commands come from the navigation guidance
 
+    def _hold_heading(self) -> None:
+        """No heading hold: the guidance closes the loop on the goal itself."""
+
     def episode_limit(self) -> np.ndarray:
         return self.budget_steps
 

@@ -35,11 +35,12 @@ PRESETS: dict[str, dict] = {
         # fell on 87.5 % of level-1 flights up, where the guidance walks at the stairs head on
         # from iteration 1841 stairs down are pyramids (TerrainConfig.pyramid_stairs); from 1931 the terrain
         # level follows getting past the features (level_rule "progress", see EnvConfig; its demotion of
-        # robots sent straight at a feature that did not get past it from 2291)
+        # robots sent straight at a feature that did not get past it from 2291); from 2411 walking commands
+        # hold their heading (CommandConfig.heading_gain): teacher 2400 turned away at the risers
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True), amp=True,
                     residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
-                    commands=CommandConfig(straight_fraction=0.4), level_rule="progress"),
+                    commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress"),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
         # rate at its 1e-5 floor for most of the first 480 iterations
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,

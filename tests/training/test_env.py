@@ -255,3 +255,35 @@ def test_straight_commands_take_their_share_and_bad_shares_are_refused():
         with pytest.raises(ValueError, match="straight_fraction|straight_wz"):
             KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1,
                                    commands=CommandConfig(**bad)))
+
+
+def test_heading_hold_steers_a_walking_robot_back_to_its_drawn_heading_and_leaves_standing_robots_alone():
+    """Robots 0-2 are told (0.6 m/s, 0 rad/s), robot 3 (0.6, 0.4), robot 4 to stand. Robot 0 keeps its heading, robot 1
+    has turned 90 deg left, robot 2 1 rad right, robot 3 keeps the heading it was told to turn to, robot 4 turned too."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=5, episode_s=4.0, terrain=TerrainConfig(levels=1), nthread=1,
+                               commands=CommandConfig(heading_gain=0.5, resample_s=(100.0, 100.0))))
+    try:
+        e._reset_envs(np.arange(5))
+        e._refresh_views(np.arange(5))
+        e.commands[:] = [[0.6, 0.0]] * 3 + [[0.6, 0.4], [0.0, 0.0]]
+        yaw0 = e.yaw.copy()
+        e._hold_heading()  # the first hold after a draw takes the robots' headings as the targets
+        np.testing.assert_allclose(e.commands[:, 1], [0.0, 0.0, 0.0, 0.4, 0.0])
+        dt = e.cfg.policy_dt
+        for k in range(1, 51):  # 1 s
+            e.yaw = yaw0 + np.array([0.0, np.pi / 2, -1.0, 0.4 * k * dt, 2.0])
+            e._hold_heading()
+        np.testing.assert_allclose(e.commands[:, 1], [0.0, -np.pi / 4, 0.5, 0.4, 0.0], atol=1e-9)
+        e._track_progress()  # the hold is not part of what the robot was told to turn
+        np.testing.assert_allclose(e.commanded_turn, [0.0, 0.0, 0.0, 0.4 * dt, 0.0], atol=1e-9)
+        e.yaw = yaw0 + np.array([0.0, np.pi, 0.0, 0.0, 0.0])  # 180 deg off: the hold is clipped to the wz range
+        e._hold_heading()
+        assert abs(e.commands[1, 1]) == pytest.approx(1.0)
+        e._resample_commands(np.array([1]))  # a new draw forgets the old target
+        e._hold_heading()
+        assert e.heading_correction[1] == 0.0
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="heading_gain"):
+        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1,
+                               commands=CommandConfig(heading_gain=-1.0)))
