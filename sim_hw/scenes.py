@@ -478,47 +478,69 @@ def _flat() -> dict:
     return dict(boxes=(), cylinders=(), goal=(5.0, 0.0, 0.0), extent=(-1.0, 6.0, -2.0, 2.0))
 
 
-def _pyramid(x0: float, width: float, rise: float, depth: float, n: int) -> list[Box]:
-    """A platform n*rise high ending at x0, ringed on every side by n-1 treads down to the ground
-    (legged_gym's pyramid stairs): nested boxes standing on the ground, each ring one tread wider all
-    round and one rise lower. The platform is as wide as the rings leave of ``width`` and reaches as far
-    behind the start (the origin) as to either side of it, so a robot turning off it steps down a flight
-    wherever it goes instead of off a cliff."""
-    run = (n - 1) * depth
-    hp = width / 2 - run
-    if hp < 0.5:
-        raise ValueError(f"a pyramid of {n} steps of {depth} m needs width >= {2 * (0.5 + run):.2f} m, got {width}")
-
+def _rings(xa: float, xb: float, hp: float, rise: float, depth: float, n: int) -> list[Box]:
+    """A platform n*rise high over [xa, xb] x [-hp, hp], ringed on every side by n-1 treads down to the
+    ground: nested boxes standing on the ground, each ring one tread wider all round and one rise lower."""
     def ring(name: str, grow: float, z: float) -> Box:
-        xa, xb = -hp - grow, x0 + grow
-        return Box(name, ((xa + xb) / 2, 0.0, z / 2), ((xb - xa) / 2, hp + grow, z / 2))
+        return Box(name, ((xa + xb) / 2, 0.0, z / 2), ((xb - xa) / 2 + grow, hp + grow, z / 2))
 
     return [ring("platform", 0.0, n * rise), *(ring(f"step_{i}", (i + 1) * depth, (n - 1 - i) * rise)
                                                for i in range(n - 1))]
 
 
+def _ring_half_width(width: float, depth: float, n: int) -> float:
+    """Half-width of the platform that n-1 treads of ``depth`` all round leave of ``width`` (>= 0.5 m)."""
+    hp = width / 2 - (n - 1) * depth
+    if hp < 0.5:
+        raise ValueError(f"a pyramid of {n} steps of {depth} m needs width >= {2 * (0.5 + (n - 1) * depth):.2f} m, "
+                         f"got {width}")
+    return hp
+
+
+def _pyramid(x0: float, width: float, rise: float, depth: float, n: int) -> list[Box]:
+    """legged_gym's pyramid stairs down: the platform ends at x0 and reaches as far behind the start (the
+    origin) as to either side of it, so a robot turning off it steps down a flight wherever it goes instead
+    of off a cliff."""
+    hp = _ring_half_width(width, depth, n)
+    return _rings(-hp, x0, hp, rise, depth, n)
+
+
+def _hill(x0: float, width: float, rise: float, depth: float, n: int, top: float) -> list[Box]:
+    """Stairs up as a stepped hill: the flight rises from x0 to a ``top`` m platform and goes down again
+    past it and on both sides, so walking on past the landing steps down instead of off a cliff."""
+    hp = _ring_half_width(width, depth, n)
+    xa = x0 + (n - 1) * depth
+    return _rings(xa, xa + top, hp, rise, depth, n)
+
+
 def _stairs(step_height: float, step_depth: float, n_steps: int, width: float, start_x: float, up: bool,
             pyramid: bool = False) -> dict:
+    """One flight up or down; ``pyramid``: down every side of the start platform (stairs down) or a
+    stepped hill, up to the landing and down past it and beside it (stairs up)."""
     _positive(step_height=step_height, step_depth=step_depth, width=width)
     _count("n_steps", n_steps, 1)
     _start_x(start_x)
     if step_height > 0.3:
         raise ValueError(f"step_height must be <= 0.3 m, got {step_height}")
-    if pyramid:
+    if pyramid and up:
+        boxes = _hill(start_x, width, step_height, step_depth, n_steps, top=2.0)
+    elif pyramid:
         boxes = _pyramid(start_x, width, step_height, step_depth, n_steps)
     else:
         boxes = _flight("", start_x, 0.0, width, step_height, step_depth, n_steps, 2.0 if up else start_x + 1.0, up)
     x_end = start_x + (n_steps - 1) * step_depth
     goal_x = x_end + 1.0 if up else x_end + 1.5
-    x_min = min(b.center[0] - b.half_size[0] for b in boxes) - 1.0 if pyramid else -1.0
+    x_min = min(b.center[0] - b.half_size[0] for b in boxes) - 1.0 if pyramid and not up else -1.0
+    x_max = max(max(b.center[0] + b.half_size[0] for b in boxes) + 1.0, goal_x + 1.0)
     return dict(boxes=tuple(boxes), cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(x_min, x_end + 3.0 if up else goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
+                extent=(x_min, x_max, -width / 2 - 1.0, width / 2 + 1.0))
 
 
 def _stairs_up(step_height: float = 0.10, step_depth: float = 0.30, n_steps: int = 6, width: float = 2.0,
-               start_x: float = 1.5) -> dict:
-    """A flight of n_steps rises from flat ground to a 2 m top landing; goal on the landing."""
-    return _stairs(step_height, step_depth, n_steps, width, start_x, up=True)
+               start_x: float = 1.5, pyramid: bool = False) -> dict:
+    """A flight of n_steps rises from flat ground to a 2 m top landing; goal on the landing. ``pyramid``:
+    the landing is the top of a stepped hill (``_hill``), with flights down past it and beside it."""
+    return _stairs(step_height, step_depth, n_steps, width, start_x, up=True, pyramid=pyramid)
 
 
 def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: int = 6, width: float = 2.0,
@@ -528,7 +550,7 @@ def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: i
     return _stairs(step_height, step_depth, n_steps, width, start_x, up=False, pyramid=pyramid)
 
 
-def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool) -> dict:
+def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, descent: bool = False) -> dict:
     _positive(angle_deg=angle_deg, length=length, width=width)
     _start_x(start_x)
     if angle_deg >= 45:
@@ -537,19 +559,26 @@ def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bo
     rise = length * math.tan(angle)
     ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)
     x_end = start_x + length
-    if up:
+    if up and descent:  # a 1 m landing, then down again at the same angle; goal on the landing
+        end = Box("landing", (x_end + 0.5, 0.0, rise / 2), (0.5, width / 2, rise / 2))
+        boxes, goal_x = (ramp, end, _ramp("ramp_down", x_end + 1.0, 0.0, width, length, angle, False)), x_end + 0.5
+    elif up:
         end = Box("landing", (x_end + 1.0, 0.0, rise / 2), (1.0, width / 2, rise / 2))
         boxes, goal_x = (ramp, end), x_end + 1.0
     else:
         end = Box("platform", ((start_x - 1.0) / 2, 0.0, rise / 2), ((start_x + 1.0) / 2, width / 2, rise / 2))
         boxes, goal_x = (end, ramp), x_end + 1.5
     return dict(boxes=boxes, cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(-1.0, x_end + 3.0 if up else goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
+                extent=(-1.0, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
+                        -width / 2 - 1.0, width / 2 + 1.0))
 
 
-def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5) -> dict:
-    """A ramp (horizontal length `length`) rising at angle_deg to a 2 m landing; goal on the landing."""
-    return _slope(angle_deg, length, width, start_x, up=True)
+def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,
+              descent: bool = False) -> dict:
+    """A ramp (horizontal length `length`) rising at angle_deg to a 2 m landing; goal on the landing.
+    ``descent``: a 1 m landing and a ramp down past it, so walking on past the landing goes down a
+    slope instead of off a cliff."""
+    return _slope(angle_deg, length, width, start_x, up=True, descent=descent)
 
 
 def _slope_down(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5) -> dict:

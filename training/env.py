@@ -114,11 +114,13 @@ class EnvConfig:
     # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
     # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
     # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
-    # "progress": up after an episode without a fall that got as far along its tile as the tile's goal
-    # (past the stairs, ramp or beam); down after a fall, or after an episode whose commands would have
-    # carried it a metre past the goal without turning it more than 45° (the commanded forward speed and
-    # yaw rate integrated) and that did not get there. Walked distance alone does not tell a stuck robot:
-    # at the first riser teacher 1840 turned and walked along it (81 % of its commanded path forward).
+    # "progress": up after an episode that got as far along its tile as the tile's goal (past the stairs,
+    # ramp or beam; a fall after that, off a landing's far edge say, does not undo it: until iteration
+    # 2450 it did, and robots that climbed and walked on were demoted); down after a fall short of the goal,
+    # or after an episode whose commands would have carried it a metre past the goal without turning it
+    # more than 45° (the commanded forward speed and yaw rate integrated) and that did not get there.
+    # Walked distance alone does not tell a stuck robot: at the first riser teacher 1840 turned and walked
+    # along it (81 % of its commanded path forward).
     # Under "survival" teacher 1840 had learnt to stop at the features: walking straight at 0.6 m/s for
     # 10 s on level-1 tiles it fell on none, and on none of 20 climbed the first 5 cm riser (it walked
     # 1.1-2.0 m of the 6 m), stalled halfway up the ramp, and half of it stopped at the stairs-down edge;
@@ -651,8 +653,8 @@ class KuavoLocoEnv(VecEnv):
         elif cfg.level_rule == "progress":
             fell, crossed = self._terminated[done_ids], self.crossed(done_ids)
             sent = (self.commanded_m[done_ids] >= self.goal_ahead_m[done_ids] + 1.0) & (self.max_turn[done_ids] <= math.pi / 4)
-            up = ~fell & crossed
-            down = fell | (sent & ~crossed)
+            up = crossed
+            down = ~crossed & (fell | sent)
         else:
             walked = np.linalg.norm(self.base_pos[done_ids, :2] - self.spawn_xy[done_ids], axis=1)
             up = walked > cfg.terrain.tile_length * 0.5

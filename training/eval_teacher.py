@@ -118,9 +118,10 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "crossed": float(np.mean(crossed[far])) if far.any() else float("nan"),
                          "crossed_of": int(far.sum()),
                          "pyramid": kind == "stairs_down" and cfg.terrain.pyramid_stairs,
+                         "hill": kind in ("stairs_up", "slope_up") and cfg.terrain.hills,
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **level_params(
                              kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
-                             pyramid_stairs=cfg.terrain.pyramid_stairs))).sum()),
+                             pyramid_stairs=cfg.terrain.pyramid_stairs, hills=cfg.terrain.hills))).sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}

@@ -36,9 +36,10 @@ PRESETS: dict[str, dict] = {
         # from iteration 1841 stairs down are pyramids (TerrainConfig.pyramid_stairs); from 1931 the terrain
         # level follows getting past the features (level_rule "progress", see EnvConfig; its demotion of
         # robots sent straight at a feature that did not get past it from 2291); from 2411 walking commands
-        # hold their heading (CommandConfig.heading_gain): teacher 2400 turned away at the risers
-        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True), amp=True,
-                    residual_reference=True,
+        # hold their heading (CommandConfig.heading_gain): teacher 2400 turned away at the risers; from 2451
+        # stairs up and slope up are hills (TerrainConfig.hills) and a fall past the goal no longer demotes
+        "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True, hills=True),
+                    amp=True, residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
                     commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress"),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
@@ -46,7 +47,7 @@ PRESETS: dict[str, dict] = {
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
     },
     "paper": {
-        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True), amp=True,
+        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True, hills=True), amp=True,
                     residual_reference=True),
         "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
     },

@@ -32,6 +32,11 @@ class TerrainConfig:
     # level-1 falls were robots turning off the platform's edges, and the survival curriculum, demoting
     # every fall, kept 87 % of the stairs-down robots at levels 0-1 (their flights 2-5 cm) for it.
     pyramid_stairs: bool = False
+    # Stairs up and slope up as hills: the way goes down again past the landing (a stepped pyramid, a ramp
+    # down), where the landing used to end at a drop of the full rise. A robot walking on past the goal
+    # fell there: the progress curriculum demoted it for its success, and PPO learnt that climbing ends in
+    # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
+    hills: bool = False
 
     def validate(self) -> None:
         unknown = set(self.types) - set(NAV_TERRAIN_TYPES)
@@ -44,16 +49,18 @@ class TerrainConfig:
 
 
 def level_params(kind: str, level: int, levels: int, tile_width: float, seed: int = 0,
-                 pyramid_stairs: bool = False) -> dict:
+                 pyramid_stairs: bool = False, hills: bool = False) -> dict:
     """Builder parameters of terrain ``kind`` at difficulty ``level`` (0 = easiest); ``seed`` lays out clutter,
-    ``pyramid_stairs`` builds stairs down as a pyramid (``TerrainConfig.pyramid_stairs``)."""
+    ``pyramid_stairs`` builds stairs down as a pyramid and ``hills`` the up tiles as hills (``TerrainConfig``)."""
     d = level / max(1, levels - 1)
     width = tile_width - 0.4
     if kind in ("stairs_up", "stairs_down"):
         stairs = dict(step_height=round(0.02 + 0.12 * d, 3), step_depth=0.30, n_steps=5, width=width, start_x=1.5)
-        return stairs | {"pyramid": True} if kind == "stairs_down" and pyramid_stairs else stairs
+        pyramid = pyramid_stairs if kind == "stairs_down" else hills
+        return stairs | {"pyramid": True} if pyramid else stairs
     if kind in ("slope_up", "slope_down"):
-        return dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
+        slope = dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
+        return slope | {"descent": True} if kind == "slope_up" and hills else slope
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level; a wall from halfway
         half = tile_width / 2 - 0.3
         n = 1 + round(2 * d)
@@ -94,7 +101,8 @@ class TerrainGrid:
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):
                 seed = cfg.obstacle_seed + lvl * len(cfg.types) + t
-                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed, cfg.pyramid_stairs))
+                sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed, cfg.pyramid_stairs,
+                                                        cfg.hills))
                 ox, oy = lvl * cfg.tile_length, t * cfg.tile_width
                 b, c = _moved(sc, ox, oy, f"L{lvl}T{t}_")
                 boxes += b

@@ -102,6 +102,35 @@ def test_pyramid_stairs_down_step_down_every_side_and_refuse_a_tile_too_narrow()
         build_scene("stairs_down", n_steps=5, width=3.0, pyramid=True)
 
 
+def test_stairs_up_as_a_hill_step_down_past_the_landing_and_beside_it():
+    s = build_scene("stairs_up", step_height=0.08, n_steps=5, width=3.6, pyramid=True)
+    treads = (np.arange(4) + 0.5) * 0.3
+    np.testing.assert_allclose(s.height_at(1.5 + treads, 0.0), [0.08, 0.16, 0.24, 0.32], atol=1e-12)  # the flight up
+    assert s.height_at(*s.goal[:2]) == pytest.approx(0.40)  # the goal on the 2 m top landing
+    np.testing.assert_allclose(s.height_at(4.7 + treads, 0.0), [0.32, 0.24, 0.16, 0.08], atol=1e-12)  # down past it
+    np.testing.assert_allclose(s.height_at(3.7, 0.6 + treads), [0.32, 0.24, 0.16, 0.08], atol=1e-12)  # and beside it
+    # from the landing, nowhere a drop of more than one rise
+    angles = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+    r = np.linspace(0.0, 4.0, 801)[:, None]
+    h = s.height_at(3.7 + r * np.cos(angles), r * np.sin(angles))
+    assert np.abs(np.diff(h, axis=0)).max() == pytest.approx(0.08) and h[-1].max() == 0.0
+    assert s.height_at(*s.start[:2]) == 0.0 and s.extent[0] <= -1.0 and s.extent[1] >= 5.9 + 1.0
+    with pytest.raises(ValueError, match="pyramid of 5 steps"):
+        build_scene("stairs_up", n_steps=5, width=3.0, pyramid=True)
+
+
+def test_slope_up_with_a_descent_ramps_down_past_its_landing():
+    s = build_scene("slope_up", angle_deg=10.0, length=2.5, width=3.6, descent=True)
+    rise = 2.5 * TAN10
+    assert s.height_at(*s.goal[:2]) == pytest.approx(rise) and s.goal[0] == pytest.approx(4.5)
+    x = np.linspace(0.0, 9.0, 1801)
+    h = s.height_at(x, np.zeros_like(x))
+    assert np.abs(np.diff(h)).max() < 0.01  # no step anywhere along the way: up, the 1 m landing, down
+    np.testing.assert_allclose(s.height_at(5.0 + np.array([0.5, 1.25, 2.0]), 0.0), rise * np.array([0.8, 0.5, 0.2]),
+                               atol=1e-12)
+    assert h[-1] == 0.0 and s.extent[1] >= 7.5
+
+
 @pytest.mark.parametrize("name", ["stairs_up", "stairs_down"])
 def test_shared_tread_faces_leave_no_hole(name):
     """Exactly on the face two treads share, the surface is one of theirs, never the ground below (a

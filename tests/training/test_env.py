@@ -107,6 +107,21 @@ def test_pyramid_stairs_replace_the_stairs_down_tiles_only_and_ship_in_the_teach
     assert all(PRESETS[p]["env"]["terrain"].pyramid_stairs for p in ("cpu", "paper"))
 
 
+def test_hills_replace_the_up_tiles_only_and_ship_in_the_teacher_presets():
+    from training.teacher import PRESETS
+
+    cliffs, hills = (TerrainGrid.build(TerrainConfig(levels=3, hills=h)) for h in (False, True))
+    up = [cliffs.cfg.types.index(k) for k in ("stairs_up", "slope_up")]
+    for t in up:  # 1.5 m past the goal on the landing: a drop to the ground before, the way down now
+        x, y = cliffs.goals[2, t] + (1.5, 0.0)
+        top = hills.scene.height_at(*hills.goals[2, t])
+        assert cliffs.scene.height_at(x, y) == 0.0 and 0.0 < hills.scene.height_at(x, y) < top
+    assert np.array_equal(cliffs.origins, hills.origins)
+    same = [b for b in cliffs.scene.boxes if not any(f"T{t}_" in b.name for t in up)]
+    assert same == [b for b in hills.scene.boxes if not any(f"T{t}_" in b.name for t in up)]
+    assert all(PRESETS[p]["env"]["terrain"].hills for p in ("cpu", "paper"))
+
+
 def test_smoke_preset_trains_end_to_end(tmp_path):
     from training.teacher import train_teacher
 
@@ -169,30 +184,32 @@ def test_terrain_curriculum_promotes_by_its_rule(rule):
 
 def test_progress_rule_promotes_robots_past_their_tiles_feature_and_demotes_those_sent_there_that_stop():
     """Robots told to walk straight at 1 m/s for 6 s on a stairs-up tile (its goal 3.7 m ahead): robot 0 walks over the flight to the
-    tile's goal, robot 1 stops at the first riser and walks along it, robot 2 walks but falls: up, down, down.
-    Robot 3 stops too but was told to turn, robot 4 to stand: neither is judged, both stay."""
-    e = KuavoLocoEnv(EnvConfig(num_envs=5, episode_s=8.0, terrain=TerrainConfig(types=("stairs_up",), levels=3),
+    tile's goal, robot 1 stops at the first riser and walks along it, robot 2 falls on the flight, robot 5 falls past the
+    goal (off the landing, say): up, down, down, up. Robot 3 stops too but was told to turn, robot 4 to stand: neither is
+    judged, both stay."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=6, episode_s=8.0, terrain=TerrainConfig(types=("stairs_up",), levels=3),
                                nthread=1, level_rule="progress"))
     try:
-        ids = np.arange(5)
+        ids = np.arange(6)
         e.level[:] = 1
         e.tile_type[:] = 0
         e._reset_envs(ids)
-        e.commands[:] = [[1.0, 0.0]] * 3 + [[1.0, 0.5], [0.0, 0.0]]
+        e.commands[:] = [[1.0, 0.0]] * 3 + [[1.0, 0.5], [0.0, 0.0], [1.0, 0.0]]
         start = e._last_xy[:] = e.terrain.origins[1, 0]  # the tile's start (spawns scatter +-0.3 m about it)
         goal_ahead = e.terrain.goals[1, 0, 0] - e.terrain.origins[1, 0, 0]
         for k in range(1, 301):  # 6 s at 50 Hz
             e.base_pos[:, :2] = start
-            e.base_pos[[0, 2], 0] += (goal_ahead + 0.1) * k / 300  # over the flight to the goal
+            e.base_pos[[0, 5], 0] += (goal_ahead + 0.1) * k / 300  # over the flight to the goal
+            e.base_pos[2, 0] += 2.0 * k / 300  # onto the flight
             e.base_pos[[1, 3], 0] += 1.3
             e.base_pos[1, 1] += 1.5 * k / 300  # along the riser
             e._track_progress()
-        np.testing.assert_allclose(e.commanded_m, [6.0] * 4 + [0.0])
-        np.testing.assert_allclose(e.max_turn, [0.0] * 3 + [3.0, 0.0])
-        np.testing.assert_array_equal(e.crossed(ids), [True, False, True, False, False])
-        e._terminated = np.array([False, False, True, False, False])
+        np.testing.assert_allclose(e.commanded_m, [6.0] * 4 + [0.0, 6.0])
+        np.testing.assert_allclose(e.max_turn, [0.0] * 3 + [3.0, 0.0, 0.0])
+        np.testing.assert_array_equal(e.crossed(ids), [True, False, False, False, False, True])
+        e._terminated = np.array([False, False, True, False, False, True])
         e._update_curriculum(ids)
-        np.testing.assert_array_equal(e.level, [2, 0, 0, 1, 1])
+        np.testing.assert_array_equal(e.level, [2, 0, 0, 1, 1, 2])
     finally:
         e.close()
 
