@@ -510,7 +510,8 @@ def test_bad_primitives_and_scenes_raise():
 
 def test_params_recorded_and_height_fast():
     s = build_scene("stairs_up", n_steps=3)
-    assert s.params == {"step_height": 0.1, "step_depth": 0.3, "n_steps": 3, "width": 2.0, "start_x": 1.5}
+    assert s.params == {"step_height": 0.1, "step_depth": 0.3, "n_steps": 3, "width": 2.0, "start_x": 1.5,
+                        "pyramid": False}
     assert build_scene("obstacles", seed=5).params["seed"] == 5
     s = build_scene("obstacles", n_boxes=15, n_cylinders=15, region=(1.0, 12.0, -4.0, 4.0), min_gap=0.3)
     rng = np.random.default_rng(0)
