@@ -109,6 +109,8 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
         # crossed counts the robots whose commands alone would carry them a metre past the goal's line
         far = commanded >= goal_ahead + 1.0
+        tile = level_params(kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
+                            pyramid_stairs=cfg.terrain.pyramid_stairs, hills=cfg.terrain.hills)
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
@@ -117,11 +119,10 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "progress": float(np.mean(walked / np.maximum(commanded, 1e-6))),
                          "crossed": float(np.mean(crossed[far])) if far.any() else float("nan"),
                          "crossed_of": int(far.sum()),
-                         "pyramid": kind == "stairs_down" and cfg.terrain.pyramid_stairs,
-                         "hill": kind in ("stairs_up", "slope_up") and cfg.terrain.hills,
-                         "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **level_params(
-                             kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
-                             pyramid_stairs=cfg.terrain.pyramid_stairs, hills=cfg.terrain.hills))).sum()),
+                         # the tile's shape as the terrain built it: stairs down as a pyramid, an up tile as a hill
+                         "pyramid": kind == "stairs_down" and tile.get("pyramid", False),
+                         "hill": kind != "stairs_down" and (tile.get("pyramid", False) or tile.get("descent", False)),
+                         "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **tile)).sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
