@@ -550,15 +550,19 @@ def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: i
     return _stairs(step_height, step_depth, n_steps, width, start_x, up=False, pyramid=pyramid)
 
 
-def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, descent: bool = False) -> dict:
+def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, descent: bool = False,
+           ascent: bool = False) -> dict:
     _positive(angle_deg=angle_deg, length=length, width=width)
     _start_x(start_x)
     if angle_deg >= 45:
         raise ValueError(f"angle_deg must be in (0, 45), got {angle_deg}")
+    if (descent and not up) or (ascent and up):
+        raise ValueError("descent is slope up's ramp down past the landing, ascent slope down's ramp up behind its platform")
     angle = math.radians(angle_deg)
     rise = length * math.tan(angle)
     ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)
     x_end = start_x + length
+    x_min = -1.0
     if up and descent:  # a 1 m landing, then down again at the same angle; goal on the landing
         end = Box("landing", (x_end + 0.5, 0.0, rise / 2), (0.5, width / 2, rise / 2))
         boxes, goal_x = (ramp, end, _ramp("ramp_down", x_end + 1.0, 0.0, width, length, angle, False)), x_end + 0.5
@@ -568,8 +572,11 @@ def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bo
     else:
         end = Box("platform", ((start_x - 1.0) / 2, 0.0, rise / 2), ((start_x + 1.0) / 2, width / 2, rise / 2))
         boxes, goal_x = (end, ramp), x_end + 1.5
+        if ascent:  # the same ramp, mirrored, up to the platform's back edge at x = -1
+            boxes += (_ramp("ramp_up", -1.0 - length, 0.0, width, length, angle, True),)
+            x_min = -2.0 - length
     return dict(boxes=boxes, cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(-1.0, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
+                extent=(x_min, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
                         -width / 2 - 1.0, width / 2 + 1.0))
 
 
@@ -581,9 +588,12 @@ def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, 
     return _slope(angle_deg, length, width, start_x, up=True, descent=descent)
 
 
-def _slope_down(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5) -> dict:
-    """Start on a platform at the ramp's top height, walk down the ramp to the ground."""
-    return _slope(angle_deg, length, width, start_x, up=False)
+def _slope_down(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,
+                ascent: bool = False) -> dict:
+    """Start on a platform at the ramp's top height, walk down the ramp to the ground. ``ascent``: the
+    same ramp rises to the platform's back edge too (a ridge), so a robot walking on from the tile
+    behind (the previous level of a training grid) climbs onto it instead of into a wall of the full rise."""
+    return _slope(angle_deg, length, width, start_x, up=False, ascent=ascent)
 
 
 def _beam(width: float = 0.25, length: float = 4.0, height: float = 0.15, start_x: float = 1.0) -> dict:

@@ -9,8 +9,10 @@ gains +-15 %; a different draw per terrain), "nominal" is the robot description 
 latency still 0-20 ms). Besides falls it reports how far the robots walked, since a robot that stops in
 front of a riser never falls: ``progress`` (the share of the commanded path walked forward, along the
 heading) and ``crossed`` (of the robots commanded a metre or more past the tile's goal, the share that
-got as far along the tile as the goal, past the stairs, ramp or beam). Prints a table and writes JSON
-next to the checkpoint.
+got as far along the tile as the goal, past the stairs, ramp or beam). A robot that walks past the far
+end of its tile's scene is done there, neither fallen nor timed out (``left_the_tile_ahead``): beyond
+lies the next level's tile, whose start platform once made a wall that counted its falls against this
+terrain. Prints a table and writes JSON next to the checkpoint.
 """
 from __future__ import annotations
 
@@ -80,7 +82,11 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         runner.load(str(checkpoint), load_cfg={"actor": True}, strict=False)
         policy = runner.get_inference_policy()
         obs = env._observations()
-        fell = np.zeros(episodes, dtype=bool)
+        tile = level_params(kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
+                            pyramid_stairs=cfg.terrain.pyramid_stairs, hills=cfg.terrain.hills)
+        tile_scene = build_scene(kind, **tile)
+        origin = env.terrain.origins[lvl, 0]
+        fell, left = np.zeros(episodes, dtype=bool), np.zeros(episodes, dtype=bool)
         done = np.zeros(episodes, dtype=bool)
         fall_xy = np.zeros((episodes, 2))
         walked, commanded, crossed = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes, dtype=bool)
@@ -89,6 +95,9 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         with torch.inference_mode():
             for _ in range(env.max_episode_length):
                 before = env.base_pos[:, :2].copy()  # a step is reset by the time it returns
+                # past the far end of its tile a robot walks the next level's: its episode ends there
+                left |= ~done & (before[:, 0] - origin[0] > tile_scene.extent[1])
+                done |= left
                 live = ~done
                 walked[live], commanded[live] = env.forward_m[live], env.commanded_m[live]
                 crossed[live], goal_ahead[live] = env.crossed(np.flatnonzero(live)), env.goal_ahead_m[live]
@@ -106,11 +115,9 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                 if done.all():
                     break
         env.close()
-        tile_xy = fall_xy[fell] - env.terrain.origins[lvl, 0]
+        tile_xy = fall_xy[fell] - origin
         # crossed counts the robots whose commands alone would carry them a metre past the goal's line
         far = commanded >= goal_ahead + 1.0
-        tile = level_params(kind, lvl, cfg.terrain.levels, cfg.terrain.tile_width,
-                            pyramid_stairs=cfg.terrain.pyramid_stairs, hills=cfg.terrain.hills)
         results[kind] = {"episodes": episodes, "level": lvl, "robot": robot, "vx_range": [0.2, vx_hi],
                          "wz_range": [-wz_hi, wz_hi],
                          "fall_rate": float(fell.mean()),
@@ -122,7 +129,8 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          # the tile's shape as the terrain built it: stairs down as a pyramid, an up tile as a hill
                          "pyramid": kind == "stairs_down" and tile.get("pyramid", False),
                          "hill": kind != "stairs_down" and (tile.get("pyramid", False) or tile.get("descent", False)),
-                         "falls_off_the_edge": int(off_the_edge(kind, tile_xy, build_scene(kind, **tile)).sum()),
+                         "falls_off_the_edge": int(off_the_edge(kind, tile_xy, tile_scene).sum()),
+                         "left_the_tile_ahead": int(left.sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead
                          "vx_error_mps": float(np.mean([np.mean(e[25:]) for e in vx_err if len(e) > 25] or [np.nan])),
                          "wz_error_radps": float(np.mean([np.mean(e[25:]) for e in wz_err if len(e) > 25] or [np.nan]))}
@@ -131,12 +139,13 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
 
 def format_table(results: dict) -> str:
     rows = ["| terrain | episodes | level | robot | commands | fall rate | of them off the tile's edges | progress "
-            "| crossed | vx error (m/s) | wz error (rad/s) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| crossed | left the tile ahead | vx error (m/s) | wz error (rad/s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind, r in results.items():
         cmd = f"vx {r['vx_range'][0]:g}-{r['vx_range'][1]:g}, wz ±{r['wz_range'][1]:g}"
         rows.append(f"| {kind} | {r['episodes']} | {r['level']} | {r['robot']} | {cmd} | "
                     f"{100 * r['fall_rate']:.1f} % | {r['falls_off_the_edge']} | {100 * r['progress']:.0f} % "
-                    f"| {100 * r['crossed']:.0f} % of {r['crossed_of']} | {r['vx_error_mps']:.3f} "
+                    f"| {100 * r['crossed']:.0f} % of {r['crossed_of']} | {r['left_the_tile_ahead']} | {r['vx_error_mps']:.3f} "
                     f"| {r['wz_error_radps']:.3f} |")
     return "\n".join(rows)
 

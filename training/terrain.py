@@ -36,6 +36,9 @@ class TerrainConfig:
     # down), where the landing used to end at a drop of the full rise. A robot walking on past the goal
     # fell there: the progress curriculum demoted it for its success, and PPO learnt that climbing ends in
     # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
+    # Slope down becomes a ridge: its ramp, mirrored, also rises to the platform's back. A robot that walked
+    # down the previous level's tile and on met the back of this platform, a wall of the full rise: teacher
+    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes.
     hills: bool = False
 
     def validate(self) -> None:
@@ -60,7 +63,9 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
         return stairs | {"pyramid": True} if pyramid else stairs
     if kind in ("slope_up", "slope_down"):
         slope = dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
-        return slope | {"descent": True} if kind == "slope_up" and hills else slope
+        if hills:
+            return slope | ({"descent": True} if kind == "slope_up" else {"ascent": True})
+        return slope
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level; a wall from halfway
         half = tile_width / 2 - 0.3
         n = 1 + round(2 * d)
@@ -109,8 +114,9 @@ class TerrainGrid:
                 cyls += c
                 origins[lvl, t] = (ox + sc.start[0], oy + sc.start[1])
                 goals[lvl, t] = (ox + sc.goal[0], oy + sc.goal[1])
+        x_min = min([-2.0, *(b.center[0] - b.half_size[0] - 1.0 for b in boxes)])  # a ridge's ramp up reaches back
         x_max = cfg.levels * cfg.tile_length + 2.0
         y_max = len(cfg.types) * cfg.tile_width
         scene = Scene("terrain_grid", tuple(boxes), tuple(cyls), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-                      (-2.0, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__})
+                      (x_min, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__})
         return cls(cfg, scene, origins, goals, scene.height_grid(cfg.grid_resolution, margin=2.0))

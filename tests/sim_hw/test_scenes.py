@@ -131,6 +131,24 @@ def test_slope_up_with_a_descent_ramps_down_past_its_landing():
     assert h[-1] == 0.0 and s.extent[1] >= 7.5
 
 
+def test_slope_down_with_an_ascent_is_a_ridge():
+    """The platform is reached from behind by the same ramp, mirrored: no wall of the full rise at x = -1."""
+    s = build_scene("slope_down", angle_deg=10.0, length=2.5, width=3.6, ascent=True)
+    rise = 2.5 * TAN10
+    x = np.linspace(-4.5, 6.0, 2101)
+    h = s.height_at(x, np.zeros_like(x))
+    assert np.abs(np.diff(h)).max() < 0.01 and h.max() == pytest.approx(rise)
+    np.testing.assert_allclose(s.height_at(np.array([-1.0, -2.25, -3.5]), 0.0), rise * np.array([1.0, 0.5, 0.0]),
+                               atol=1e-12)
+    assert s.height_at(*s.start[:2]) == pytest.approx(rise) and s.extent[0] <= -3.5 - 1.0
+    plain = build_scene("slope_down", angle_deg=10.0, length=2.5, width=3.6)
+    assert plain.height_at(-1.0 - 1e-6, 0.0) == 0.0  # the wall the ascent replaces
+    with pytest.raises(ValueError, match="ascent"):
+        build_scene("slope_up", ascent=True)
+    with pytest.raises(ValueError, match="descent"):
+        build_scene("slope_down", descent=True)
+
+
 @pytest.mark.parametrize("name", ["stairs_up", "stairs_down"])
 def test_shared_tread_faces_leave_no_hole(name):
     """Exactly on the face two treads share, the surface is one of theirs, never the ground below (a

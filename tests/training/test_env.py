@@ -107,7 +107,7 @@ def test_pyramid_stairs_replace_the_stairs_down_tiles_only_and_ship_in_the_teach
     assert all(PRESETS[p]["env"]["terrain"].pyramid_stairs for p in ("cpu", "paper"))
 
 
-def test_hills_replace_the_up_tiles_only_and_ship_in_the_teacher_presets():
+def test_hills_replace_the_up_tiles_and_ridge_slope_down_only_and_ship_in_the_teacher_presets():
     from training.teacher import PRESETS
 
     cliffs, hills = (TerrainGrid.build(TerrainConfig(levels=3, hills=h)) for h in (False, True))
@@ -116,9 +116,16 @@ def test_hills_replace_the_up_tiles_only_and_ship_in_the_teacher_presets():
         x, y = cliffs.goals[2, t] + (1.5, 0.0)
         top = hills.scene.height_at(*hills.goals[2, t])
         assert cliffs.scene.height_at(x, y) == 0.0 and 0.0 < hills.scene.height_at(x, y) < top
+    down = cliffs.cfg.types.index("slope_down")
+    for lvl in (1, 2):  # 10 cm behind the platform a robot from the tile behind met a wall; now a ramp up
+        x, y = cliffs.origins[lvl, down] - (1.1, 0.0)
+        top = hills.scene.height_at(*hills.origins[lvl, down])
+        assert cliffs.scene.height_at(x, y) == 0.0 and 0.8 * top < hills.scene.height_at(x, y) < top
+    assert hills.scene.extent[0] < cliffs.scene.extent[0]  # level 0's ramp up reaches behind the grid's old edge
     assert np.array_equal(cliffs.origins, hills.origins)
-    same = [b for b in cliffs.scene.boxes if not any(f"T{t}_" in b.name for t in up)]
-    assert same == [b for b in hills.scene.boxes if not any(f"T{t}_" in b.name for t in up)]
+    changed = (*up, down)
+    same = [b for b in cliffs.scene.boxes if not any(f"T{t}_" in b.name for t in changed)]
+    assert same == [b for b in hills.scene.boxes if not any(f"T{t}_" in b.name for t in changed)]
     assert all(PRESETS[p]["env"]["terrain"].hills for p in ("cpu", "paper"))
 
 

@@ -348,6 +348,22 @@ def test_falls_beside_or_behind_a_raised_tile_count_as_off_its_edge():
     assert not off_the_edge("flat", xy, build_scene("flat")).any()
 
 
+def test_eval_teacher_ends_an_episode_past_the_far_end_of_its_tile(teacher_ckpt, tmp_path, monkeypatch):
+    """Beyond a tile lies the next level's: a robot that gets there is done, neither fallen nor counted on."""
+    from sim_hw import scenes
+    from training import eval_teacher
+
+    def short(kind, **params):  # every tile ends 1 m behind its start: each robot is past it at once
+        sc = scenes.build_scene(kind, **params)
+        return replace(sc, extent=(sc.extent[0] - 1.0, -1.0, *sc.extent[2:]))
+
+    monkeypatch.setattr(eval_teacher, "build_scene", short)
+    results = eval_teacher.run(teacher_ckpt, "smoke", episodes=2, level=0, seed=1, out=tmp_path / "e.json")
+    for r in results.values():
+        assert r["left_the_tile_ahead"] == 2 and r["fall_rate"] == 0.0 and r["progress"] == 0.0
+    assert "| left the tile ahead |" in (tmp_path / "e.md").read_text()
+
+
 def test_eval_teacher_reports_every_terrain(teacher_ckpt, tmp_path):
     from training.eval_teacher import run
     from training.terrain import TERRAIN_TYPES
