@@ -61,9 +61,11 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
     for t, kind in enumerate(tqdm(TERRAIN_TYPES, desc="eval-teacher", unit="terrain")):
         cfg = env_config(preset, seed + t, nthread)
         # one terrain type per grid (as ``training.evaluate`` does): in the training grid a robot that
-        # wandered sideways off its tile met the 9-10 cm side edges of the neighbouring stairs and ramps
+        # wandered sideways off its tile met the 9-10 cm side edges of the neighbouring stairs and ramps;
+        # and the levels twice as far apart: a slope-down ridge's ramp up begins 3.5 m behind its start,
+        # which in the training grid is 1 m short of the goal of the tile before
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0, type_weights=None,
-                      terrain=replace(cfg.terrain, types=(kind,)),
+                      terrain=replace(cfg.terrain, types=(kind,), tile_length=2 * cfg.terrain.tile_length),
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
                       dr=replace(cfg.dr, push_interval_s=1e9, variants=1 if robot == "nominal" else cfg.dr.variants))
         vx_hi, wz_hi = vx_max or cfg.commands.vx[1], wz_max or cfg.commands.wz[1]

@@ -38,7 +38,9 @@ class TerrainConfig:
     # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
     # Slope down becomes a ridge: its ramp, mirrored, also rises to the platform's back. A robot that walked
     # down the previous level's tile and on met the back of this platform, a wall of the full rise: teacher
-    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes.
+    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes. The
+    # ridge's ramp up begins 3.5 m behind its start, in the last metres of the tile before: that tile's goal
+    # lies a metre up it.
     hills: bool = False
 
     def validate(self) -> None:
