@@ -47,7 +47,16 @@ class RuntimeConfig:
     goal_tolerance_m: float = 0.5
     goal_heading_tolerance_rad: float = 0.5
     default_time_budget_s: float | None = None  # None: the policy contract's rule, as in training
-    budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> STAND
+    budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> halt
+    # halt (a spent budget, a teleop cancel): the goal moves to where the robot is, with the budget of a
+    # goal that near, and the loop STANDs once the robot's mean speed and yaw rate over halt_window_s are
+    # below halt_speed_m_s and halt_turn_rad_s, or halt_s later. STAND straight from a walk at speed falls:
+    # the shipped student, lockstep rig, flat, budgets 0.5-8 s: fell after all 10 such STANDs, and after
+    # 1 of the 10 halts (the goal moved 1 m ahead instead: 2 of 4). halt_s 0: STAND at once.
+    halt_speed_m_s: float = 0.1
+    halt_turn_rad_s: float = 0.1
+    halt_window_s: float = 0.5
+    halt_s: float = 4.0
     torch_threads: int = 1
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
     can_rate_hz: float = 250.0  # CAN command/feedback cycle (Leju's SDK runs 250 Hz; see bench/can_bus.py)
@@ -63,6 +72,11 @@ class RuntimeConfig:
             raise ValueError("spin_us must be within one tick period")
         if not (0.5 <= self.standup_s <= 20.0) or not (0.05 <= self.blend_s <= 5.0):
             raise ValueError("standup_s in [0.5, 20], blend_s in [0.05, 5]")
+        if not (0.0 <= self.budget_grace_s <= 60.0) or not (0.0 <= self.halt_s <= 10.0):
+            raise ValueError(f"budget_grace_s {self.budget_grace_s} outside [0, 60] or halt_s {self.halt_s} outside [0, 10]")
+        if not (0.0 < self.halt_speed_m_s <= 1.0 and 0.0 < self.halt_turn_rad_s <= 1.0 and 0.1 <= self.halt_window_s <= 2.0):
+            raise ValueError(f"halt_speed_m_s {self.halt_speed_m_s} or halt_turn_rad_s {self.halt_turn_rad_s} outside "
+                             f"(0, 1], or halt_window_s {self.halt_window_s} outside [0.1, 2]")
         if self.default_time_budget_s is not None and not (1.0 <= self.default_time_budget_s <= 600.0):
             raise ValueError(f"default_time_budget_s {self.default_time_budget_s} outside [1, 600] (or null)")
         s = self.safety

@@ -12,6 +12,7 @@ High-rate I/O lives in the drivers' own threads; this thread only reads their la
 """
 from __future__ import annotations
 
+from collections import deque
 import logging
 import threading
 import time
@@ -58,6 +59,7 @@ class Goal:
     yaw: float
     budget_s: float
     t_set: float  # the runtime clock's seconds
+    halt: str | None = None  # why the goal is where the robot was: a halt (``ControlLoop.halt``)
 
 
 def quat_gravity_yaw(quat: np.ndarray) -> tuple[np.ndarray, float]:
@@ -103,6 +105,8 @@ class ControlLoop:
         self._estop = threading.Event()
         self._stop = threading.Event()
         self._goal: Goal | None = None
+        self._halt_reason: str | None = None  # a halt asked for, for the control thread to place
+        self._halt_track: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, yaw) while halting
         self._goal_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._last_cmd: JointCommand | None = None
@@ -124,6 +128,37 @@ class ControlLoop:
     def set_goal(self, goal: Goal | None) -> None:
         with self._goal_lock:
             self._goal = goal
+            self._halt_reason = None
+
+    def _replace_goal(self, old: Goal, new: Goal | None) -> bool:
+        """The control thread's own goal change, unless the slow side set another goal meanwhile."""
+        with self._goal_lock:
+            if self._goal is not old:
+                return False
+            self._goal, self._halt_reason = new, None
+            return True
+
+    def _halt_motion(self, t: float) -> tuple[float, float]:
+        """Mean ground speed and yaw rate over the last ``halt_window_s`` of a halt (inf until then)."""
+        track = self._halt_track
+        while len(track) > 1 and track[1][0] <= t - self.cfg.halt_window_s:
+            track.popleft()
+        t0, x0, y0, yaw0 = track[0]
+        if t - t0 < self.cfg.halt_window_s - 1e-6:
+            return float("inf"), float("inf")
+        _, x, y, yaw = track[-1]
+        turned = abs((yaw - yaw0 + np.pi) % (2 * np.pi) - np.pi)
+        return float(np.hypot(x - x0, y - y0) / (t - t0)), float(turned / (t - t0))
+
+    def halt(self, reason: str) -> bool:
+        """Stop walking the way the policy stops at a goal: from the next tick the goal is where the robot
+        is, and the loop STANDs once it stands still (``halt_speed_m_s``, ``halt_turn_rad_s``), or ``halt_s``
+        later. False, and nothing changes, when no goal is being walked."""
+        with self._goal_lock:
+            if self._goal is None or self._goal.halt is not None:
+                return False
+            self._halt_reason = reason
+            return True
 
     def start(self) -> None:
         self.clock.attach()  # before the thread runs: a simulated clock must not move on without it
@@ -286,7 +321,7 @@ class ControlLoop:
 
     def _policy_targets(self, js, imu, base_pos, yaw, gravity, t: float) -> np.ndarray | None:
         with self._goal_lock:
-            goal = self._goal
+            goal, halt = self._goal, self._halt_reason
         if goal is None or base_pos is None or self.extero is None:
             self.sm.request("stand", t, js.q, "no goal" if goal is None else "no pose/exteroception")
             return None
@@ -298,18 +333,35 @@ class ControlLoop:
         dist = float(np.hypot(goal.x - base_pos[0], goal.y - base_pos[1]))
         self.state.goal_distance = dist
         time_left = goal.budget_s - (t - goal.t_set)
-        if dist < self.cfg.goal_tolerance_m:
+        if goal.halt is not None:
+            self._halt_track.append((t, float(base_pos[0]), float(base_pos[1]), yaw))
+            speed, turn = self._halt_motion(t)
+            still = speed < self.cfg.halt_speed_m_s and turn < self.cfg.halt_turn_rad_s
+            if (t - goal.t_set >= self.cfg.halt_s or still) and self._replace_goal(goal, None):
+                measured = np.isfinite(speed)  # not yet over a whole window (halt_s 0): unknown, not infinite
+                self.on_event("halted", {"reason": goal.halt, "goal_distance": dist, "time_s": t - goal.t_set,
+                                         "speed_m_s": speed if measured else None, "turn_rad_s": turn if measured else None})
+                self.sm.request("stand", t, js.q, goal.halt)
+                return None
+        elif dist < self.cfg.goal_tolerance_m:
             self.state.goal_reached = True
             self.state.time_to_goal_s = t - goal.t_set
             self.on_event("goal_reached", {"distance": dist, "time_s": t - goal.t_set})
             self.set_goal(None)
             self.sm.request("stand", t, js.q, "goal reached")
             return None
-        if time_left < -self.cfg.budget_grace_s:
-            self.on_event("goal_timeout", {"distance": dist, "budget_s": goal.budget_s})
-            self.set_goal(None)
-            self.sm.request("stand", t, js.q, "time budget exhausted")
-            return None
+        elif halt is not None or time_left < -self.cfg.budget_grace_s:
+            if halt is None:
+                halt = "time budget exhausted"
+                self.on_event("goal_timeout", {"distance": dist, "budget_s": goal.budget_s})
+            # the budget a goal this near gets (time left, as the policy sees it, as at any new goal)
+            budget = float(self.policy.contract.default_time_budget(0.0))
+            here = Goal(float(base_pos[0]), float(base_pos[1]), yaw, budget, t, halt)
+            if self._replace_goal(goal, here):
+                self._halt_track.clear()
+                self.on_event("halting", {"reason": halt, "goal_distance": dist, "halt_s": self.cfg.halt_s})
+            # this tick walks towards the halt's goal (or the slow side's new one): the next decides afresh
+            return self._policy_targets(js, imu, base_pos, yaw, gravity, t)
         cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
         contract = self.policy.contract
         n = len(contract.joint_names)

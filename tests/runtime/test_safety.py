@@ -81,6 +81,11 @@ def test_config_validation_names_the_key(tmp_path):
     p.write_text("[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):
         load_config(p)
+    for bad, key in (('{"halt_s": -1}', "halt_s"), ('{"halt_turn_rad_s": 5}', "halt_turn_rad_s"),
+                     ('{"halt_speed_m_s": 0}', "halt_speed_m_s"), ('{"budget_grace_s": 1e9}', "budget_grace_s")):
+        p.write_text(bad)
+        with pytest.raises(ValueError, match=key):
+            load_config(p)
 
 
 def test_desktop_rig_loosens_timing_and_keeps_the_rest(tmp_path):
