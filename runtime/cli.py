@@ -314,7 +314,7 @@ class Run:
                 return True, "goal set"
             if req.op == "cancel":
                 if loop.halt(f"cancel from {req.client}"):  # walks to a stop first: STAND at speed falls
-                    return True, f"goal cancelled: halting, STAND in {self.cfg.halt_s:g} s"
+                    return True, f"goal cancelled: halting, STAND once still (at most {self.cfg.halt_s:g} s)"
                 loop.set_goal(None)
                 loop.request("stand", f"cancel from {req.client}")
                 return True, "goal cancelled"

@@ -12,10 +12,10 @@ High-rate I/O lives in the drivers' own threads; this thread only reads their la
 """
 from __future__ import annotations
 
-from collections import deque
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 

@@ -128,9 +128,10 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "progress": float(np.mean(walked / np.maximum(commanded, 1e-6))),
                          "crossed": float(np.mean(crossed[far])) if far.any() else float("nan"),
                          "crossed_of": int(far.sum()),
-                         # the tile's shape as the terrain built it: stairs down as a pyramid, an up tile as a hill
+                         # the tile's shape as the terrain built it: stairs down as a pyramid, an up tile as a
+                         # hill, slope down as a ridge (a hill too)
                          "pyramid": kind == "stairs_down" and tile.get("pyramid", False),
-                         "hill": kind != "stairs_down" and (tile.get("pyramid", False) or tile.get("descent", False)),
+                         "hill": kind != "stairs_down" and any(tile.get(k, False) for k in ("pyramid", "descent", "ascent")),
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, tile_scene).sum()),
                          "left_the_tile_ahead": int(left.sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead
