@@ -81,22 +81,26 @@ def test_shipped_student_walks_to_the_flat_goal_in_lockstep_and_repeats_exactly(
     assert runs[0]["path_length_m"] == runs[1]["path_length_m"]
 
 
-def _halts(events: list[dict], reason: str) -> None:
+def _halts(events: list[dict], reason: str, fell: bool = False) -> None:
     """The walk ended in a halt for ``reason``: walking towards a goal where the robot stopped, then STAND
-    once it stood still, or ``halt_s`` after the halt began."""
+    once it stood still, or ``halt_s`` after the halt began (unless it ``fell`` on the way)."""
     from runtime.config import RuntimeConfig
 
-    halting, halted = (next(e for e in events if e["kind"] == k) for k in ("halting", "halted"))
-    assert reason in halting["reason"] and halted["reason"] == halting["reason"], events
+    found = {e["kind"]: e for e in reversed(events) if e["kind"] in ("halting", "halted")}
+    assert "halting" in found and reason in found["halting"]["reason"], events
+    assert "goal_reached" not in [e["kind"] for e in events]
+    if fell:
+        return
+    halting, halted = found["halting"], found.get("halted")
+    assert halted is not None and halted["reason"] == halting["reason"], events
     cfg = RuntimeConfig()
     still = halted["speed_m_s"] is not None and halted["speed_m_s"] < cfg.halt_speed_m_s \
         and halted["turn_rad_s"] < cfg.halt_turn_rad_s
     assert halted["t"] - halting["t"] == pytest.approx(cfg.halt_s, abs=0.03) or still, halted
-    assert "goal_reached" not in [e["kind"] for e in events]
 
 
 def test_a_spent_time_budget_halts_the_walk_and_stands_without_falling(tmp_path):
-    """STAND straight from a walk at speed fell 0.9 s after every budget expiry (the shipped student, flat
+    """STAND straight from a walk at speed fell 0.6-1.0 s after every budget expiry (the shipped student, flat
     ground): the walk now halts first, walking towards where the robot was when the budget ran out."""
     out = tmp_path / "run"
     s = _lockstep_run(out, "--scene", "flat", "--goal", "8,0,0", "--time-budget", "4", "--duration", "16")
@@ -116,30 +120,33 @@ def test_a_spent_time_budget_halts_the_walk_and_stands_without_falling(tmp_path)
 
 
 def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
+    """A goal and then a cancel from the teleop client: the cancel lands while the walk is on."""
     endpoint = loopback_endpoint(free_port())
     out = tmp_path / "run"
     run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--seed", "0", "--scene",
-                            "flat", "--goal", "8,0,0", "--duration", "16", "--out", str(out), "--no-status",
-                            "--teleop-endpoint", endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            "flat", "--duration", "30", "--out", str(out), "--no-status", "--teleop-endpoint", endpoint],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     teleop = [sys.executable, "-m", "runtime.teleop_cli", "--endpoint", endpoint, "--timeout", "60"]
     try:
         deadline = time.monotonic() + 120
-        while True:  # until it has walked a metre
-            st = subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=60)
-            if st.returncode == 0 and (json.loads(st.stdout).get("goal_distance_m") or 8.0) < 7.0:
+        while True:  # until it stands
+            st = subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=90)
+            if st.returncode == 0 and json.loads(st.stdout)["state"] == "STAND":
                 break
             assert time.monotonic() < deadline and run.poll() is None, st.stdout + st.stderr
             time.sleep(0.3)
-        cancel = subprocess.run([*teleop, "cancel"], capture_output=True, text=True, timeout=60)
+        goal = subprocess.run([*teleop, "goal", "8", "0", "0"], capture_output=True, text=True, timeout=90)
+        assert goal.returncode == 0, goal.stdout + goal.stderr
+        cancel = subprocess.run([*teleop, "cancel"], capture_output=True, text=True, timeout=90)
         assert cancel.returncode == 0 and "halting" in cancel.stdout, cancel.stdout + cancel.stderr
-        run.wait(timeout=120)
+        run.wait(timeout=180)
     finally:
         if run.poll() is None:
             run.terminate()
             run.wait(timeout=30)
-    # the tick a cancel lands on varies with the wall clock, and whether the shipped student then stands is
-    # chaotic (see RuntimeConfig.halt_s): this checks the halt, not the student
-    _halts(json.loads((out / "events.json").read_text()), "cancel from")
+    # whether the shipped student then stands is chaotic (see RuntimeConfig.halt_s): this checks the halt
+    s = json.loads((out / "summary.json").read_text())
+    _halts(json.loads((out / "events.json").read_text()), "cancel from", fell=s["fell"])
 
 
 def test_lockstep_refuses_the_wall_clock_parts():
