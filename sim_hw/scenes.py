@@ -556,8 +556,6 @@ def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bo
     _start_x(start_x)
     if angle_deg >= 45:
         raise ValueError(f"angle_deg must be in (0, 45), got {angle_deg}")
-    if (descent and not up) or (ascent and up):
-        raise ValueError("descent is slope up's ramp down past the landing, ascent slope down's ramp up behind its platform")
     angle = math.radians(angle_deg)
     rise = length * math.tan(angle)
     ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)

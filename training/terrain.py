@@ -104,6 +104,7 @@ class TerrainGrid:
         boxes: list[Box] = []
         cyls: list[Cylinder] = []
         origins = np.zeros((cfg.levels, len(cfg.types), 2))
+        x_min = -2.0  # or farther back, where a tile's own extent reaches behind its start (a ridge's ramp up)
         goals = np.zeros_like(origins)
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):
@@ -116,7 +117,7 @@ class TerrainGrid:
                 cyls += c
                 origins[lvl, t] = (ox + sc.start[0], oy + sc.start[1])
                 goals[lvl, t] = (ox + sc.goal[0], oy + sc.goal[1])
-        x_min = min([-2.0, *(b.center[0] - b.half_size[0] - 1.0 for b in boxes)])  # a ridge's ramp up reaches back
+                x_min = min(x_min, ox + sc.extent[0])
         x_max = cfg.levels * cfg.tile_length + 2.0
         y_max = len(cfg.types) * cfg.tile_width
         scene = Scene("terrain_grid", tuple(boxes), tuple(cyls), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
