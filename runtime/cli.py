@@ -558,6 +558,9 @@ def plot_trajectory(scene, traj: np.ndarray, path: Path, goal) -> None:
         if b.kind == "terrain":
             (cx, cy, _), (hx, hy, _) = b.center, b.half_size
             ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="#9aa5b1", alpha=0.5))
+    for f in scene.frustums:  # its foot, and its top drawn darker
+        for (xa, xb, ya, yb), alpha in ((f.footprint(), 0.3), (f.footprint(f.height), 0.5)):
+            ax.add_patch(Rectangle((xa, ya), xb - xa, yb - ya, color="#9aa5b1", alpha=alpha))
     ax.plot(traj[:, 1], traj[:, 2], color="#1f4e8c", lw=2, label="base (ground truth)")
     ax.plot(*traj[0, 1:3], "go", label="start")
     if goal:

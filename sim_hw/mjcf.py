@@ -192,11 +192,11 @@ def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, ac
     t = robot.torso
     torso_extras = "\n".join("      " + x for x in _body_extras(robot, "base_link", ""))
     start_xy, start_yaw, ground = (0.0, 0.0), 0.0, 0.0
-    scene_geoms = ""
+    scene_geoms = scene_assets = ""
     if scene is not None:
         start_xy, start_yaw = scene.start[:2], scene.start[2]
         ground = float(scene.height_at(np.array(start_xy[0]), np.array(start_xy[1])))
-        scene_geoms = scene.mjcf_worldbody()
+        scene_geoms, scene_assets = scene.mjcf_worldbody(), scene.mjcf_assets()
     key = home_qpos(robot, start_xy, start_yaw, ground)
     name = quoteattr(f"{robot.name}" + (f" in {scene.name}" if scene is not None else ""))
     return f"""<mujoco model={name}>
@@ -208,6 +208,7 @@ def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, ac
     <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.36 0.40" rgb2="0.26 0.29 0.33" width="512" height="512"/>
     <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance="0.05"/>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.6 0.75 0.9" rgb2="0.15 0.2 0.3" width="256" height="256"/>
+{scene_assets}
   </asset>
 {_defaults(robot)}
   <worldbody>

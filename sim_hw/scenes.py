@@ -1,9 +1,10 @@
-"""Scenes built only from MuJoCo primitive boxes and vertical cylinders.
+"""Scenes built from MuJoCo primitive boxes, vertical cylinders and convex frustum meshes (hills).
 
 One Scene is shared by the hardware emulator (as MJCF geoms), the training environments (terrain height,
 exact or gridded) and navigation/perception scoring (obstacle footprints), so every answer here comes from
 the same primitives and needs no MuJoCo. Heightfields are avoided on purpose: they cost ~2.5x in contacts
-and ~9x in ray casting.
+and ~9x in ray casting. A hill's corners, where two slopes meet, are beyond any union of boxes: the
+frustum (eight vertices, one convex mesh) is the one non-primitive, and its top is still exact in closed form.
 
 Conventions: world x forward, y left, z up; the ground plane z = 0 lies under everything and is added by
 the model builder (geom "floor"), not here. Box orientation is MuJoCo's default intrinsic 'xyz' Euler
@@ -27,6 +28,7 @@ _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]*")
 _CELL = 0.05  # m, smallest cell of height_at's lookup table
 _MAX_CELLS = 1 << 18
 EPS = 1e-9  # m, slack of the exact primitive tests against rounding
+_HILL_FOOT = 0.05  # m, how far a frustum's mesh reaches below the ground
 
 
 def _check_finite(what: str, values) -> None:
@@ -107,6 +109,46 @@ class Cylinder:
             raise ValueError(f"cylinder {self.name}: kind must be one of {_KINDS}, got {self.kind!r}")
 
 
+@dataclass(frozen=True)
+class Frustum:
+    """A hill standing on the ground: a level top rectangle ``height`` high over center +- top_half, whose
+    four sides fall as planes to the ground ``runs`` metres further out (back -x, front +x, right -y,
+    left +y). It is convex, so its top is min(height, the four side planes) over its footprint, corners
+    included; MuJoCo collides with it as one convex mesh."""
+
+    name: str
+    center: tuple[float, float]
+    top_half: tuple[float, float]
+    height: float
+    runs: tuple[float, float, float, float]
+    kind: Kind = "terrain"
+
+    def __post_init__(self) -> None:
+        _check_name(self.name)
+        if len(self.center) != 2 or len(self.top_half) != 2 or len(self.runs) != 4:
+            raise ValueError(f"frustum {self.name}: center (x, y), top_half (hx, hy) and runs (back, front, right, "
+                             "left) are needed")
+        _check_finite(f"frustum {self.name} numbers", (*self.center, *self.top_half, self.height, *self.runs))
+        if min(*self.top_half, self.height, *self.runs) <= 0:
+            raise ValueError(f"frustum {self.name}: top_half, height and runs must be > 0")
+        if self.kind != "terrain":  # navigation's obstacle footprints are boxes and cylinders
+            raise ValueError(f"frustum {self.name}: kind must be 'terrain', got {self.kind!r}")
+
+    def planes(self) -> np.ndarray:
+        """(5, 3) planes z = a*x + b*y + c: the top, then the back, front, right and left sides."""
+        (cx, cy), (hx, hy), h = self.center, self.top_half, self.height
+        rb, rf, rr, rl = self.runs
+        return np.array([(0.0, 0.0, h),
+                         (h / rb, 0.0, h - h / rb * (cx - hx)), (-h / rf, 0.0, h + h / rf * (cx + hx)),
+                         (0.0, h / rr, h - h / rr * (cy - hy)), (0.0, -h / rl, h + h / rl * (cy + hy))])
+
+    def footprint(self, z: float = 0.0) -> tuple[float, float, float, float]:
+        """xmin, xmax, ymin, ymax where the sides, extended, cut the level z (<= height)."""
+        (cx, cy), (hx, hy), h = self.center, self.top_half, self.height
+        rb, rf, rr, rl = (r * (h - z) / h for r in self.runs)
+        return cx - hx - rb, cx + hx + rf, cy - hy - rr, cy + hy + rl
+
+
 @dataclass(frozen=True, eq=False)
 class HeightGrid:
     """Terrain heights sampled on a regular grid: heights[i, j] at (origin_x + i*res, origin_y + j*res)."""
@@ -159,13 +201,20 @@ class _Tables:
     half: np.ndarray  # (n_box, 3) slab half-width: in t for sloped axes, in u for horizontal ones
     vertical: np.ndarray  # (n_box, 3) box axis is horizontal: the vertical line is inside its slab always or never
     cyl: np.ndarray  # (n_cyl, 4) cx, cy, r^2, top
+    hill: np.ndarray  # (n_frustum, 5, 3) Frustum.planes
 
     def tops(self, prim: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact top z of primitive `prim` on the vertical line through (x, y) (-inf where it misses),
-        and the face that gives it (the box axis 0-2, or 3 for a cylinder top)."""
+        and the face that gives it (the box axis 0-2, 3 for a cylinder top, 4 + a frustum's plane)."""
         top, face = np.full(prim.shape, -np.inf), np.full(prim.shape, 3)
-        n_box = len(self.coef)
+        n_box, n_round = len(self.coef), len(self.coef) + len(self.cyl)
         b = prim < n_box
+        f = prim >= n_round
+        p = self.hill[prim[f] - n_round]
+        z = p[..., 0] * x[f, None] + p[..., 1] * y[f, None] + p[..., 2]
+        face[f] = 4 + z.argmin(axis=1)
+        z = z.min(axis=1)
+        top[f] = np.where(z >= -EPS, np.maximum(z, 0.0), -np.inf)
         coef, w, vert = self.coef[prim[b]], self.half[prim[b]], self.vertical[prim[b]]
         u = coef[..., 0] * x[b, None] + coef[..., 1] * y[b, None] + coef[..., 2]
         # EPS: where two abutting boxes share a face (stair treads), both slab tests must not miss
@@ -175,9 +224,10 @@ class _Tables:
         hi = hi.min(axis=1)
         lo = np.where(vert, -np.inf, u - w).max(axis=1)
         top[b] = np.where(lo <= hi + EPS, hi, -np.inf)
-        c = self.cyl[prim[~b] - n_box]
-        hit = (x[~b] - c[:, 0]) ** 2 + (y[~b] - c[:, 1]) ** 2 <= c[:, 2] + EPS
-        top[~b] = np.where(hit, c[:, 3], -np.inf)
+        r = ~b & ~f
+        c = self.cyl[prim[r] - n_box]
+        hit = (x[r] - c[:, 0]) ** 2 + (y[r] - c[:, 1]) ** 2 <= c[:, 2] + EPS
+        top[r] = np.where(hit, c[:, 3], -np.inf)
         return top, face
 
 
@@ -221,8 +271,8 @@ def _candidates(bounds: np.ndarray) -> tuple[tuple[float, float], float, tuple[i
     return (float(x0), float(y0)), cell, (nx, ny), cand.reshape(nx * ny, -1)
 
 
-def _build_tables(boxes: tuple[Box, ...], cylinders: tuple[Cylinder, ...]) -> _Tables:
-    bounds, zmax = [], []  # footprint AABB and highest point of every primitive, boxes first
+def _build_tables(boxes: tuple[Box, ...], cylinders: tuple[Cylinder, ...], frustums: tuple[Frustum, ...]) -> _Tables:
+    bounds, zmax = [], []  # footprint AABB and highest point of every primitive: boxes, cylinders, frustums
     for b in boxes:
         r, c, h = rotation_matrix(b.euler), b.center, np.array(b.half_size)
         ex, ey = np.abs(r[0]) @ h, np.abs(r[1]) @ h
@@ -232,11 +282,15 @@ def _build_tables(boxes: tuple[Box, ...], cylinders: tuple[Cylinder, ...]) -> _T
         (x, y), r = c.center, c.radius
         bounds.append((x - r, x + r, y - r, y + r))
         zmax.append(c.base_z + c.height)
+    for f in frustums:
+        bounds.append(f.footprint())
+        zmax.append(f.height)
     zmax = np.array(zmax + [-np.inf])  # [-1]: the padding slot of the candidate table
     cyl = np.array([(*c.center, c.radius**2, c.base_z + c.height) for c in cylinders]).reshape(-1, 4)
+    hill = np.array([f.planes() for f in frustums]).reshape(-1, 5, 3)
     origin, cell, (nx, ny), cand = _candidates(np.array(bounds).reshape(-1, 4))
     plane, mixed = np.zeros((3, nx * ny)), cand[:, 0] >= 0
-    t = _Tables(origin, cell, (nx, ny), plane, mixed, cand, *_slabs(boxes), cyl)
+    t = _Tables(origin, cell, (nx, ny), plane, mixed, cand, *_slabs(boxes), cyl, hill)
 
     # A candidate owns a cell when it meets the vertical lines at the 4 corners of the (slightly grown)
     # cell through the same face (a face projects to a convex set, so it then covers the whole cell with
@@ -259,10 +313,13 @@ def _build_tables(boxes: tuple[Box, ...], cylinders: tuple[Cylinder, ...]) -> _T
     owned = owner.any(1)
     k = owner.argmax(1)[owned]
     p, f = cc[owned, k], face[owned, k, 0]
-    pl, bx = np.zeros((len(p), 3)), p < len(boxes)
+    n_round = len(boxes) + len(cylinders)
+    pl, bx, hl = np.zeros((len(p), 3)), p < len(boxes), p >= n_round
     pl[bx] = t.coef[p[bx], f[bx]]
     pl[bx, 2] += t.half[p[bx], f[bx]]
-    pl[~bx, 2] = cyl[p[~bx] - len(boxes), 3]
+    rd = ~bx & ~hl
+    pl[rd, 2] = cyl[p[rd] - len(boxes), 3]
+    pl[hl] = hill[p[hl] - n_round, f[hl] - 4]
     plane[:, cells[owned]] = pl.T
     mixed[cells[owned]] = False
     return t
@@ -277,11 +334,13 @@ class Scene:
     goal: tuple[float, float, float]  # x, y, yaw
     extent: tuple[float, float, float, float]  # xmin, xmax, ymin, ymax of the interesting area
     params: dict  # builder parameters, for provenance
+    frustums: tuple[Frustum, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "boxes", tuple(self.boxes))
         object.__setattr__(self, "cylinders", tuple(self.cylinders))
-        names = [p.name for p in (*self.boxes, *self.cylinders)]
+        object.__setattr__(self, "frustums", tuple(self.frustums))
+        names = [p.name for p in (*self.boxes, *self.cylinders, *self.frustums)]
         if len(set(names)) != len(names):
             raise ValueError(f"scene {self.name}: primitive names must be unique, got {names}")
         for b in self.boxes:
@@ -303,14 +362,14 @@ class Scene:
 
     @cached_property
     def _tables(self) -> _Tables:
-        return _build_tables(self.boxes, self.cylinders)
+        return _build_tables(self.boxes, self.cylinders, self.frustums)
 
     def height_at(self, x, y) -> np.ndarray:
         """Exact top-surface height at (x, y) over all primitives (obstacles included), 0 on bare ground,
         NaN for non-finite queries; any broadcastable shapes.
 
         Boxes are met by the vertical line with the slab method in the box frame, so any orientation is
-        exact; most points are answered by their cell's plane (see _Tables).
+        exact, and frustums by their lowest plane; most points are answered by their cell's plane (see _Tables).
         """
         x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
         shape, x, y = x.shape, x.ravel(), y.ravel()
@@ -405,15 +464,26 @@ class Scene:
 
     # ---- MuJoCo ---------------------------------------------------------------------------------------
 
+    def mjcf_assets(self) -> str:
+        """<mesh/> lines for the <asset> section: one convex mesh per frustum, its vertices in world
+        coordinates, its base 5 cm below the ground (the side planes extended) so no seam opens at z = 0."""
+        lines = []
+        for f in self.frustums:
+            (cx, cy), (hx, hy), h = f.center, f.top_half, f.height
+            xa, xb, ya, yb = f.footprint(-_HILL_FOOT)
+            top = [(cx - hx, cy - hy, h), (cx + hx, cy - hy, h), (cx + hx, cy + hy, h), (cx - hx, cy + hy, h)]
+            base = [(xa, ya, -_HILL_FOOT), (xb, ya, -_HILL_FOOT), (xb, yb, -_HILL_FOOT), (xa, yb, -_HILL_FOOT)]
+            lines.append(f'<mesh name="{f.name}" vertex="{_fmt(v for p in top + base for v in p)}"/>')
+        return "\n".join(lines)
+
     def mjcf_worldbody(self) -> str:
         """<geom/> lines for the worldbody (no ground plane; the model builder adds the plane 'floor').
 
         Boxes carry their rotation as quat, not euler, so the text means the same under any
-        <compiler angle=...>; cylinders sit at mid-height with size (radius, half-height).
+        <compiler angle=...>; cylinders sit at mid-height with size (radius, half-height); frustums are
+        the meshes of ``mjcf_assets`` at the world origin.
         """
-        def fmt(values) -> str:
-            return " ".join(repr(float(v)) for v in values)
-
+        fmt = _fmt
         lines = []
         for b in self.boxes:
             rot = "" if not any(b.euler) else f' quat="{fmt(euler_to_quat(b.euler))}"'
@@ -423,7 +493,13 @@ class Scene:
             pos = (*c.center, c.base_z + c.height / 2)
             lines.append(f'<geom name="{c.name}" class="{c.kind}" type="cylinder" pos="{fmt(pos)}" '
                          f'size="{fmt((c.radius, c.height / 2))}"/>')
+        for f in self.frustums:
+            lines.append(f'<geom name="{f.name}" class="{f.kind}" type="mesh" mesh="{f.name}"/>')
         return "\n".join(lines)
+
+
+def _fmt(values) -> str:
+    return " ".join(repr(float(v)) for v in values)
 
 
 # ---- builders ---------------------------------------------------------------------------------------------
@@ -551,16 +627,17 @@ def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: i
 
 
 def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, descent: bool = False,
-           ascent: bool = False) -> dict:
+           hill: bool = False) -> dict:
     _positive(angle_deg=angle_deg, length=length, width=width)
     _start_x(start_x)
     if angle_deg >= 45:
         raise ValueError(f"angle_deg must be in (0, 45), got {angle_deg}")
     angle = math.radians(angle_deg)
     rise = length * math.tan(angle)
-    ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)
     x_end = start_x + length
-    x_min = -1.0
+    if hill:
+        return _slope_hill(rise, length, width, start_x)
+    ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)
     if up and descent:  # a 1 m landing, then down again at the same angle; goal on the landing
         end = Box("landing", (x_end + 0.5, 0.0, rise / 2), (0.5, width / 2, rise / 2))
         boxes, goal_x = (ramp, end, _ramp("ramp_down", x_end + 1.0, 0.0, width, length, angle, False)), x_end + 0.5
@@ -570,12 +647,26 @@ def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bo
     else:
         end = Box("platform", ((start_x - 1.0) / 2, 0.0, rise / 2), ((start_x + 1.0) / 2, width / 2, rise / 2))
         boxes, goal_x = (end, ramp), x_end + 1.5
-        if ascent:  # the same ramp, mirrored, up to the platform's back edge at x = -1
-            boxes += (_ramp("ramp_up", -1.0 - length, 0.0, width, length, angle, True),)
-            x_min = -2.0 - length
     return dict(boxes=boxes, cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(x_min, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
+                extent=(-1.0, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
                         -width / 2 - 1.0, width / 2 + 1.0))
+
+
+_HILL_TOP_WIDTH = 1.2  # m, the narrowest top a slope-down hill keeps (its sides steepen to fit the width)
+
+
+def _slope_hill(rise: float, length: float, width: float, start_x: float) -> dict:
+    """The start platform, x in [-1, start_x], as the top of a hill (``Frustum``): the ramp ahead and one
+    behind fall over ``length`` and the sides over as much of it as ``width`` leaves beside a top of at
+    least _HILL_TOP_WIDTH, so a robot turning off the platform walks down a slope, never off a drop."""
+    side = min(length, (width - _HILL_TOP_WIDTH) / 2)
+    if side <= 0:
+        raise ValueError(f"a hill needs width > {_HILL_TOP_WIDTH} m, got {width}")
+    hill = Frustum("hill", ((start_x - 1.0) / 2, 0.0), ((start_x + 1.0) / 2, width / 2 - side), rise,
+                   (length, length, side, side))
+    goal_x = start_x + length + 1.5
+    return dict(boxes=(), cylinders=(), frustums=(hill,), goal=(goal_x, 0.0, 0.0),
+                extent=(-2.0 - length, goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
 
 
 def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,
@@ -587,11 +678,12 @@ def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, 
 
 
 def _slope_down(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,
-                ascent: bool = False) -> dict:
-    """Start on a platform at the ramp's top height, walk down the ramp to the ground. ``ascent``: the
-    same ramp rises to the platform's back edge too (a ridge), so a robot walking on from the tile
-    behind (the previous level of a training grid) climbs onto it instead of into a wall of the full rise."""
-    return _slope(angle_deg, length, width, start_x, up=False, ascent=ascent)
+                hill: bool = False) -> dict:
+    """Start on a platform at the ramp's top height, walk down the ramp to the ground. ``hill``: the
+    platform is the top of a hill (``_slope_hill``) that falls away on every side, so neither a robot
+    turning off it nor one walking on from the tile behind (the previous level of a training grid) meets
+    a drop or a wall of the full rise."""
+    return _slope(angle_deg, length, width, start_x, up=False, hill=hill)
 
 
 def _beam(width: float = 0.25, length: float = 4.0, height: float = 0.15, start_x: float = 1.0) -> dict:

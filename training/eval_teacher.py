@@ -37,16 +37,20 @@ ROBOTS = ("randomised", "nominal")
 
 def off_the_edge(kind: str, xy: np.ndarray, tile: Scene) -> np.ndarray:
     """Whether falls at tile-frame positions ``xy`` (N, 2; the start at the origin, +x ahead) lie beside the
-    tile's feature or behind a down tile's start platform, by the tile scene's own boxes: where a turning
-    robot walks off a raised tile rather than over the stairs or the ramp. Stepping off is the beam's own
-    test, and flat ground has no edge."""
+    tile's feature or behind a down tile's start platform, by the tile scene's own primitives (a hill's
+    top, not its foot): where a turning robot walks off a raised tile rather than over the stairs or the
+    ramp. Stepping off is the beam's own test, and flat ground has no edge."""
     xy = np.atleast_2d(xy)
-    if kind in ("flat", "beam") or not tile.boxes:
+    rects = [(b.center[0] - b.half_size[0], b.center[1] - b.half_size[1], b.center[1] + b.half_size[1])
+             for b in tile.boxes]
+    rects += [(f.center[0] - f.top_half[0], f.center[1] - f.top_half[1], f.center[1] + f.top_half[1])
+              for f in tile.frustums]
+    if kind in ("flat", "beam") or not rects:
         return np.zeros(len(xy), dtype=bool)
-    half_width = max(abs(b.center[1]) + b.half_size[1] for b in tile.boxes)
-    off = np.abs(xy[:, 1]) > half_width
-    if kind.endswith("_down"):  # the platform the robot starts on is the rearmost box
-        off |= xy[:, 0] < min(b.center[0] - b.half_size[0] for b in tile.boxes)
+    x_back, y_min, y_max = np.array(rects).T
+    off = (xy[:, 1] < y_min.min()) | (xy[:, 1] > y_max.max())
+    if kind.endswith("_down"):  # the platform the robot starts on is the rearmost primitive
+        off |= xy[:, 0] < x_back.min()
     return off
 
 
@@ -128,10 +132,9 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "progress": float(np.mean(walked / np.maximum(commanded, 1e-6))),
                          "crossed": float(np.mean(crossed[far])) if far.any() else float("nan"),
                          "crossed_of": int(far.sum()),
-                         # the tile's shape as the terrain built it: stairs down as a pyramid, an up tile as a
-                         # hill, slope down as a ridge (a hill too)
+                         # the tile's shape as the terrain built it: stairs down as a pyramid, the others as hills
                          "pyramid": kind == "stairs_down" and tile.get("pyramid", False),
-                         "hill": kind != "stairs_down" and any(tile.get(k, False) for k in ("pyramid", "descent", "ascent")),
+                         "hill": kind != "stairs_down" and any(tile.get(k, False) for k in ("pyramid", "descent", "hill")),
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, tile_scene).sum()),
                          "left_the_tile_ahead": int(left.sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead

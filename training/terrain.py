@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sim_hw.scenes import Box, Cylinder, HeightGrid, Scene, build_scene
+from sim_hw.scenes import Box, Cylinder, Frustum, HeightGrid, Scene, build_scene
 
 TERRAIN_TYPES = ("flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam")
 NAV_TERRAIN_TYPES = ("obstacles", "detour", *TERRAIN_TYPES)  # the navigation task adds clutter to the terrains
@@ -36,11 +36,14 @@ class TerrainConfig:
     # down), where the landing used to end at a drop of the full rise. A robot walking on past the goal
     # fell there: the progress curriculum demoted it for its success, and PPO learnt that climbing ends in
     # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
-    # Slope down becomes a ridge: its ramp, mirrored, also rises to the platform's back. A robot that walked
-    # down the previous level's tile and on met the back of this platform, a wall of the full rise: teacher
-    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes. The
-    # ridge's ramp up begins 3.5 m behind its start, in the last metres of the tile before: that tile's goal
-    # lies a metre up it.
+    # Slope down becomes a hill (a frustum): its start platform falls away on every side. A robot that walked
+    # down the previous level's tile and on met the back of the platform, a wall of the full rise: teacher
+    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes; and 17
+    # of teacher 3320's 25 level-2 falls under turning commands were off the platform's sides while it was a
+    # ridge (a box ramp behind, drops beside). The hill's back begins 3.5 m behind its start, in the last
+    # metres of the tile before: that tile's goal lies a metre up it. Its sides fall over 1.35 m, steeper
+    # than its front at a level's angle (15.5 deg beside an 8.5 deg front at level 2 of 5), which is as much
+    # as a 4 m tile holds beside a 1.2 m top.
     hills: bool = False
 
     def validate(self) -> None:
@@ -65,8 +68,10 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
         return stairs | {"pyramid": True} if pyramid else stairs
     if kind in ("slope_up", "slope_down"):
         slope = dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
-        if hills:
-            return slope | ({"descent": True} if kind == "slope_up" else {"ascent": True})
+        if hills and kind == "slope_up":
+            return slope | {"descent": True}
+        if hills:  # the hill's foot reaches 5 cm short of the tiles beside it
+            return slope | {"hill": True, "width": tile_width - 0.1}
         return slope
     if kind == "obstacles":  # clutter between start and a goal 6 m ahead, denser with the level; a wall from halfway
         half = tile_width / 2 - 0.3
@@ -83,11 +88,12 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
     return {}
 
 
-def _moved(scene: Scene, dx: float, dy: float, prefix: str) -> tuple[list[Box], list[Cylinder]]:
+def _moved(scene: Scene, dx: float, dy: float, prefix: str) -> tuple[list[Box], list[Cylinder], list[Frustum]]:
     boxes = [replace(b, name=prefix + b.name, center=(b.center[0] + dx, b.center[1] + dy, b.center[2]))
              for b in scene.boxes]
-    cyls = [replace(c, name=prefix + c.name, center=(c.center[0] + dx, c.center[1] + dy)) for c in scene.cylinders]
-    return boxes, cyls
+    cyls, hills = ([replace(p, name=prefix + p.name, center=(p.center[0] + dx, p.center[1] + dy)) for p in prims]
+                   for prims in (scene.cylinders, scene.frustums))
+    return boxes, cyls, hills
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,6 +109,7 @@ class TerrainGrid:
         cfg.validate()
         boxes: list[Box] = []
         cyls: list[Cylinder] = []
+        hills: list[Frustum] = []
         origins = np.zeros((cfg.levels, len(cfg.types), 2))
         x_min = -2.0  # or farther back, where a tile's own extent reaches behind its start (a ridge's ramp up)
         goals = np.zeros_like(origins)
@@ -112,14 +119,16 @@ class TerrainGrid:
                 sc = build_scene(kind, **level_params(kind, lvl, cfg.levels, cfg.tile_width, seed, cfg.pyramid_stairs,
                                                         cfg.hills))
                 ox, oy = lvl * cfg.tile_length, t * cfg.tile_width
-                b, c = _moved(sc, ox, oy, f"L{lvl}T{t}_")
+                b, c, h = _moved(sc, ox, oy, f"L{lvl}T{t}_")
                 boxes += b
                 cyls += c
+                hills += h
                 origins[lvl, t] = (ox + sc.start[0], oy + sc.start[1])
                 goals[lvl, t] = (ox + sc.goal[0], oy + sc.goal[1])
                 x_min = min(x_min, ox + sc.extent[0])
         x_max = cfg.levels * cfg.tile_length + 2.0
         y_max = len(cfg.types) * cfg.tile_width
         scene = Scene("terrain_grid", tuple(boxes), tuple(cyls), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-                      (x_min, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__})
+                      (x_min, x_max, -cfg.tile_width / 2, y_max - cfg.tile_width / 2), {"terrain": cfg.__dict__},
+                      tuple(hills))
         return cls(cfg, scene, origins, goals, scene.height_grid(cfg.grid_resolution, margin=2.0))

@@ -131,22 +131,59 @@ def test_slope_up_with_a_descent_ramps_down_past_its_landing():
     assert h[-1] == 0.0 and s.extent[1] >= 7.5
 
 
-def test_slope_down_with_an_ascent_is_a_ridge():
-    """The platform is reached from behind by the same ramp, mirrored: no wall of the full rise at x = -1."""
-    s = build_scene("slope_down", angle_deg=10.0, length=2.5, width=3.6, ascent=True)
+def test_slope_down_as_a_hill_falls_away_on_every_side_without_a_step():
+    """The start platform is the top of a frustum: the ramp ahead, the same ramp mirrored behind, and sides
+    falling over what the width leaves beside a 1.2 m top; no step anywhere, corners included."""
+    s = build_scene("slope_down", angle_deg=10.0, length=2.5, width=3.9, hill=True)
     rise = 2.5 * TAN10
-    x = np.linspace(-4.5, 6.0, 2101)
-    h = s.height_at(x, np.zeros_like(x))
-    assert np.abs(np.diff(h)).max() < 0.01 and h.max() == pytest.approx(rise)
-    np.testing.assert_allclose(s.height_at(np.array([-1.0, -2.25, -3.5]), 0.0), rise * np.array([1.0, 0.5, 0.0]),
+    (hill,) = s.frustums
+    assert not s.boxes and hill.top_half[1] == pytest.approx(0.6) and hill.runs == (2.5, 2.5, 1.35, 1.35)
+    xs, ys = np.meshgrid(np.linspace(-5.0, 6.5, 1151), np.linspace(-2.5, 2.5, 501), indexing="ij")
+    h = s.height_at(xs, ys)
+    assert np.abs(np.diff(h, axis=0)).max() < 0.01 and np.abs(np.diff(h, axis=1)).max() < 0.01
+    assert h.max() == pytest.approx(rise) and s.height_at(*s.start[:2]) == pytest.approx(rise)
+    np.testing.assert_allclose(s.height_at(np.array([-1.0, -2.25, -3.5, 2.75]), 0.0), rise * np.array([1, 0.5, 0, 0.5]),
                                atol=1e-12)
-    assert s.height_at(*s.start[:2]) == pytest.approx(rise) and s.extent[0] <= -3.5 - 1.0
+    # beside the top the sides fall over 1.35 m; at a corner the steeper of the two sides governs
+    np.testing.assert_allclose(s.height_at(0.0, np.array([0.6, 1.275, -1.95])), rise * np.array([1, 0.5, 0]), atol=1e-12)
+    assert s.height_at(2.75, 1.275) == pytest.approx(rise * 0.5)  # 0.5 of both runs: the same height
+    assert s.height_at(2.0, 1.275) == pytest.approx(rise * 0.5) and s.height_at(2.75, 0.9) == pytest.approx(rise * 0.5)
+    assert s.extent[0] <= -3.5 - 1.0 and s.extent[2] <= -1.95
     plain = build_scene("slope_down", angle_deg=10.0, length=2.5, width=3.6)
-    assert plain.height_at(-1.0 - 1e-6, 0.0) == 0.0  # the wall the ascent replaces
-    with pytest.raises(ValueError, match="ascent"):
-        build_scene("slope_up", ascent=True)
+    assert plain.height_at(-1.0 - 1e-6, 0.0) == 0.0 and plain.height_at(0.0, 1.8 + 1e-6) == 0.0  # the drops it replaces
+    with pytest.raises(ValueError, match="hill needs width"):
+        build_scene("slope_down", width=1.2, hill=True)
+    with pytest.raises(ValueError, match="no parameter"):
+        build_scene("slope_up", hill=True)
     with pytest.raises(ValueError, match="descent"):
         build_scene("slope_down", descent=True)
+
+
+def test_a_hill_in_mujoco_is_where_its_heights_say():
+    """The frustum's convex mesh, compiled by MuJoCo, meets downward rays at height_at, corners and foot
+    included (MuJoCo re-centres meshes on their centroid; the geom must put it back)."""
+    s = build_scene("slope_down", angle_deg=12.0, length=2.0, width=3.4, hill=True)
+    xml = (f'<mujoco><asset>{s.mjcf_assets()}</asset><default><default class="terrain"/></default><worldbody>'
+           f'<geom name="floor" type="plane" size="10 10 .1"/>{s.mjcf_worldbody()}</worldbody></mujoco>')
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(-4.0, 5.5, 400), rng.uniform(-2.2, 2.2, 400)
+    np.testing.assert_allclose(np.maximum(ray_heights(model, data, x, y), 0.0), s.height_at(x, y), atol=1e-6)
+    grid = s.height_grid(0.02)
+    np.testing.assert_allclose(grid.lookup(x, y), s.height_at(x, y), atol=2e-3)
+
+
+def test_frustums_refuse_bad_shapes():
+    from sim_hw.scenes import Frustum
+
+    Frustum("ok", (0.0, 0.0), (1.0, 0.5), 0.2, (1.0, 1.0, 0.5, 0.5))
+    for kwargs, match in (({"height": 0.0}, "> 0"), ({"runs": (1.0, 1.0, 0.5)}, "runs"),
+                          ({"top_half": (1.0, float("nan"))}, "finite"), ({"kind": "obstacle"}, "terrain")):
+        args = dict(name="bad", center=(0.0, 0.0), top_half=(1.0, 0.5), height=0.2, runs=(1.0, 1.0, 0.5, 0.5)) | kwargs
+        with pytest.raises(ValueError, match=match):
+            Frustum(**args)
 
 
 @pytest.mark.parametrize("name", ["stairs_up", "stairs_down"])

@@ -107,7 +107,7 @@ def test_pyramid_stairs_replace_the_stairs_down_tiles_only_and_ship_in_the_teach
     assert all(PRESETS[p]["env"]["terrain"].pyramid_stairs for p in ("cpu", "paper"))
 
 
-def test_hills_replace_the_up_tiles_and_ridge_slope_down_only_and_ship_in_the_teacher_presets():
+def test_hills_replace_the_up_tiles_and_slope_down_only_and_ship_in_the_teacher_presets():
     from training.teacher import PRESETS
 
     cliffs, hills = (TerrainGrid.build(TerrainConfig(levels=3, hills=h)) for h in (False, True))
@@ -117,11 +117,14 @@ def test_hills_replace_the_up_tiles_and_ridge_slope_down_only_and_ship_in_the_te
         top = hills.scene.height_at(*hills.goals[2, t])
         assert cliffs.scene.height_at(x, y) == 0.0 and 0.0 < hills.scene.height_at(x, y) < top
     down = cliffs.cfg.types.index("slope_down")
-    for lvl in (1, 2):  # 10 cm behind the platform a robot from the tile behind met a wall; now a ramp up
-        x, y = cliffs.origins[lvl, down] - (1.1, 0.0)
+    for lvl in (1, 2):  # 10 cm behind and beside the platform a robot met a wall or a drop; now a slope
         top = hills.scene.height_at(*hills.origins[lvl, down])
-        assert cliffs.scene.height_at(x, y) == 0.0 and 0.8 * top < hills.scene.height_at(x, y) < top
-    assert hills.scene.extent[0] < cliffs.scene.extent[0]  # level 0's ramp up reaches behind the grid's old edge
+        for dxy in ((-1.1, 0.0), (0.0, 1.9), (0.0, -1.9)):
+            x, y = cliffs.origins[lvl, down] + dxy
+            assert cliffs.scene.height_at(x, y) == 0.0 and 0.0 < hills.scene.height_at(x, y) < top
+        assert hills.scene.height_at(*(hills.origins[lvl, down] + (0.0, 2.0))) == 0.0  # the row beside is untouched
+    assert len(hills.scene.frustums) == 3 and not cliffs.scene.frustums
+    assert hills.scene.extent[0] < cliffs.scene.extent[0]  # level 0's back slope reaches behind the grid's old edge
     assert np.array_equal(cliffs.origins, hills.origins)
     changed = (*up, down)
     same = [b for b in cliffs.scene.boxes if not any(f"T{t}_" in b.name for t in changed)]

@@ -344,6 +344,9 @@ def test_falls_beside_or_behind_a_raised_tile_count_as_off_its_edge():
     tile = {k: build_scene(k, width=3.6) for k in ("stairs_down", "slope_up")}  # the down platform from x = -1 m
     np.testing.assert_array_equal(off_the_edge("stairs_down", xy, tile["stairs_down"]), [0, 1, 1, 1, 0])
     np.testing.assert_array_equal(off_the_edge("slope_up", xy, tile["slope_up"]), [0, 1, 1, 0, 0])
+    hill = build_scene("slope_down", width=3.6, hill=True)  # its top: x from -1 m, |y| <= 0.6 m
+    np.testing.assert_array_equal(off_the_edge("slope_down", xy, hill), [0, 1, 1, 1, 0])
+    assert off_the_edge("slope_down", np.array([[0.0, 0.7]]), hill).all()
     assert not off_the_edge("beam", xy, build_scene("beam", width=0.5)).any()
     assert not off_the_edge("flat", xy, build_scene("flat")).any()
 
