@@ -88,6 +88,12 @@ class NavConfig:
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
     navigation_guidance: bool = True
+    # Halts: in this share of episodes the goal moves, at a uniform time from halt_after_s on, to where the
+    # robot stands, with the budget a goal that near gets: the runtime's halt (ControlLoop.halt, on a
+    # teleop cancel or a spent budget), so the student learns to stop from a walk. A student that never saw
+    # one fell in 3 of 10 lockstep halts, and in 10 of 10 when STAND came straight from the walk.
+    halt_fraction: float = 0.15
+    halt_after_s: float = 1.0
 
 
 class DepthRaycaster:
@@ -151,6 +157,7 @@ class KuavoNavEnv(KuavoLocoEnv):
         n = cfg.env.num_envs
         self.goal = np.zeros((n, 3))
         self.budget_steps = np.ones(n, dtype=np.int64)
+        self.halt_step = np.full(n, -1, dtype=np.int64)  # the episode step of its halt; -1: none
         self.scan_bias = np.zeros(n)
         self.min_obstacle_distance = np.full(n, np.inf)
         self.student_action = np.zeros((n, NUM_ACTIONS))
@@ -161,6 +168,9 @@ class KuavoNavEnv(KuavoLocoEnv):
         cfg.rewards.validate(NAV_REWARD_TERMS)
         if not 0.0 <= cfg.landing_goal_x < 1.0:
             raise ValueError(f"landing_goal_x must be in [0, 1) m (the landing is 2 m long), got {cfg.landing_goal_x}")
+        if not (0.0 <= cfg.halt_fraction <= 1.0 and 0.0 < cfg.halt_after_s < 60.0):
+            raise ValueError(f"halt_fraction must be in [0, 1] and halt_after_s in (0, 60) s, got "
+                             f"{cfg.halt_fraction}, {cfg.halt_after_s}")
         if cfg.levels not in LEVEL_SAMPLING:
             raise ValueError(f"levels must be one of {LEVEL_SAMPLING}, not {cfg.levels!r}")
         if (cfg.env.gait_period, cfg.env.policy_dt) != (contract.gait_period_s, contract.dt):
@@ -219,6 +229,9 @@ class KuavoNavEnv(KuavoLocoEnv):
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
         budget = self.contract.default_time_budget(dist)
         self.budget_steps[ids] = np.round(budget / self.cfg.policy_dt).astype(np.int64)
+        first = round(cfg.halt_after_s / self.cfg.policy_dt)
+        at = rng.integers(first, np.maximum(self.budget_steps[ids], first + 1))  # before the budget's last step
+        self.halt_step[ids] = np.where(rng.uniform(0.0, 1.0, k) < cfg.halt_fraction, at, -1)
         self.scan_bias[ids] = rng.uniform(-cfg.scan_bias_m, cfg.scan_bias_m, k)
         self.min_obstacle_distance[ids] = np.inf
         self.student_action[ids] = 0.0
@@ -226,7 +239,19 @@ class KuavoNavEnv(KuavoLocoEnv):
         self._route_stale[ids] = True
 
     def _resample_commands(self, ids: np.ndarray) -> None:
-        self.cmd_timer[ids] = np.inf  # commands come from the navigation guidance
+        """Commands come from the navigation guidance; the goal is what changes mid-episode, at a halt."""
+        self.cmd_timer[ids] = np.inf
+        self._halt(np.flatnonzero(self.episode_length_buf.numpy() == self.halt_step))
+
+    def _halt(self, ids: np.ndarray) -> None:
+        """The runtime's halt: the goal moves to the robot's pose, with a fresh budget for a goal that near."""
+        if len(ids) == 0:
+            return
+        self.goal[ids] = np.stack([self.base_pos[ids, 0], self.base_pos[ids, 1], self.yaw[ids]], 1)
+        fresh = round(float(self.contract.default_time_budget(0.0)) / self.cfg.policy_dt)
+        self.budget_steps[ids] = self.episode_length_buf.numpy()[ids] + fresh
+        self.halt_step[ids] = -1
+        self._route_stale[ids] = True
 
     def _hold_heading(self) -> None:
         """No heading hold: the guidance closes the loop on the goal itself."""

@@ -145,6 +145,38 @@ def test_goals_on_up_tiles_lie_on_their_landing_and_elsewhere_as_before():
         KuavoNavEnv(replace(cfg, landing_goal_x=1.0))
 
 
+def test_halts_move_the_goal_under_the_robot_with_a_fresh_budget_as_the_runtime_does():
+    cfg = NavConfig(levels="uniform", halt_fraction=0.5, halt_after_s=0.1)
+    cfg.env = replace(cfg.env, num_envs=24, nthread=1, terrain=TerrainConfig(types=("flat",), levels=2))
+    env = KuavoNavEnv(cfg)
+    try:
+        halting = env.halt_step >= 0
+        assert 4 <= halting.sum() <= 20 and np.all(env.halt_step[halting] >= 5)
+        assert np.all(env.halt_step[halting] < env.budget_steps[halting])
+        env.halt_step[halting] = 8  # all halts at the eighth step, for the test
+        before = env.goal.copy()
+        for _ in range(8):
+            env.step(torch.zeros(env.num_envs, 26))
+        pose = np.stack([env.base_pos[:, 0], env.base_pos[:, 1], env.yaw], 1)
+        np.testing.assert_allclose(env.goal[halting], pose[halting])
+        np.testing.assert_array_equal(env.goal[~halting], before[~halting])
+        fresh = env.contract.default_time_budget(0.0)
+        np.testing.assert_allclose(env.time_left()[halting], fresh)
+        assert np.all(env.halt_step[halting] == -1)  # one halt an episode
+        obs = env.get_observations()  # the student sees the goal where it stands, and the fresh budget
+        np.testing.assert_allclose(obs["proprio"][halting, -3].numpy() / 0.1, fresh, atol=1e-4)
+        assert np.all(env.goal_distance()[halting] < 1e-9)
+        for _ in range(cfg.guidance_every):  # the guidance, run once since, commands a stop at the goal
+            env.step(torch.zeros(env.num_envs, 26))
+        near = halting & (env.goal_distance() < 0.3)
+        assert near.sum() >= 4 and np.all(env.commands[near, :2] == 0.0)
+    finally:
+        env.close()
+    for bad in (dict(halt_fraction=1.5), dict(halt_after_s=0.0)):
+        with pytest.raises(ValueError, match="halt_fraction"):
+            KuavoNavEnv(replace(cfg, **bad))
+
+
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
     """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
     step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
