@@ -94,7 +94,7 @@ def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, s
                same_start: bool = False, physics: str = "rollout") -> KuavoNavEnv:
     difficulty(level)
     rows = EVAL_OBSTACLE_LAYOUTS if scene in NAV_SCENES and not same_start else 1
-    cfg = NavConfig(spawn_yaw=spawn_yaw)
+    cfg = NavConfig(spawn_yaw=spawn_yaw, halt_fraction=0.0)  # the paper's metrics: every goal stays put
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
                       terrain=TerrainConfig(types=(scene,) * rows, levels=EVAL_LEVELS,

@@ -229,14 +229,16 @@ class KuavoNavEnv(KuavoLocoEnv):
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
         budget = self.contract.default_time_budget(dist)
         self.budget_steps[ids] = np.round(budget / self.cfg.policy_dt).astype(np.int64)
-        first = round(cfg.halt_after_s / self.cfg.policy_dt)
-        at = rng.integers(first, np.maximum(self.budget_steps[ids], first + 1))  # before the budget's last step
-        self.halt_step[ids] = np.where(rng.uniform(0.0, 1.0, k) < cfg.halt_fraction, at, -1)
         self.scan_bias[ids] = rng.uniform(-cfg.scan_bias_m, cfg.scan_bias_m, k)
         self.min_obstacle_distance[ids] = np.inf
         self.student_action[ids] = 0.0
         self.commands[ids] = 0.0
         self._route_stale[ids] = True
+        self.halt_step[ids] = -1
+        if cfg.halt_fraction > 0:  # drawn only then, so that without halts the random stream is as before
+            first = round(cfg.halt_after_s / self.cfg.policy_dt)
+            at = rng.integers(first, np.maximum(self.budget_steps[ids], first + 1))  # before the budget's last step
+            self.halt_step[ids] = np.where(rng.uniform(0.0, 1.0, k) < cfg.halt_fraction, at, -1)
 
     def _resample_commands(self, ids: np.ndarray) -> None:
         """Commands come from the navigation guidance; the goal is what changes mid-episode, at a halt."""

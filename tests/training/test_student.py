@@ -355,6 +355,7 @@ def test_eval_levels_are_the_training_curriculums(teacher_ckpt):
     assert env.terrain.scene.height_at(ox + x, np.full_like(x, oy)).max() == pytest.approx(
         expected.height_at(x, np.zeros_like(x)).max())
     assert np.hypot(*(env.base_pos[0, :2] - (ox, oy))) < 0.5
+    assert env.nav.halt_fraction == 0.0 and np.all(env.halt_step == -1)  # evaluation goals never move
     env.close()
 
 
