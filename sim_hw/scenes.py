@@ -626,8 +626,7 @@ def _stairs_down(step_height: float = 0.10, step_depth: float = 0.30, n_steps: i
     return _stairs(step_height, step_depth, n_steps, width, start_x, up=False, pyramid=pyramid)
 
 
-def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, descent: bool = False,
-           hill: bool = False) -> dict:
+def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bool, hill: bool = False) -> dict:
     _positive(angle_deg=angle_deg, length=length, width=width)
     _start_x(start_x)
     if angle_deg >= 45:
@@ -636,45 +635,43 @@ def _slope(angle_deg: float, length: float, width: float, start_x: float, up: bo
     rise = length * math.tan(angle)
     x_end = start_x + length
     if hill:
-        return _slope_hill(rise, length, width, start_x)
+        return _slope_hill(rise, length, width, start_x, up)
     ramp = _ramp("ramp", start_x, 0.0, width, length, angle, up)
-    if up and descent:  # a 1 m landing, then down again at the same angle; goal on the landing
-        end = Box("landing", (x_end + 0.5, 0.0, rise / 2), (0.5, width / 2, rise / 2))
-        boxes, goal_x = (ramp, end, _ramp("ramp_down", x_end + 1.0, 0.0, width, length, angle, False)), x_end + 0.5
-    elif up:
+    if up:
         end = Box("landing", (x_end + 1.0, 0.0, rise / 2), (1.0, width / 2, rise / 2))
         boxes, goal_x = (ramp, end), x_end + 1.0
     else:
         end = Box("platform", ((start_x - 1.0) / 2, 0.0, rise / 2), ((start_x + 1.0) / 2, width / 2, rise / 2))
         boxes, goal_x = (end, ramp), x_end + 1.5
     return dict(boxes=boxes, cylinders=(), goal=(goal_x, 0.0, 0.0),
-                extent=(-1.0, x_end + (length + 2.0 if descent else 3.0) if up else goal_x + 1.0,
-                        -width / 2 - 1.0, width / 2 + 1.0))
+                extent=(-1.0, x_end + 3.0 if up else goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
 
 
-_HILL_TOP_WIDTH = 1.2  # m, the narrowest top a slope-down hill keeps (its sides steepen to fit the width)
+_HILL_TOP_WIDTH = 1.2  # m, the narrowest top a slope hill keeps (its sides steepen to fit the width)
 
 
-def _slope_hill(rise: float, length: float, width: float, start_x: float) -> dict:
-    """The start platform, x in [-1, start_x], as the top of a hill (``Frustum``): the ramp ahead and one
-    behind fall over ``length`` and the sides over as much of it as ``width`` leaves beside a top of at
-    least _HILL_TOP_WIDTH, so a robot turning off the platform walks down a slope, never off a drop."""
+def _slope_hill(rise: float, length: float, width: float, start_x: float, up: bool) -> dict:
+    """A hill (``Frustum``) whose front and back fall over ``length`` and whose sides fall over as much of
+    it as ``width`` leaves beside a top of at least _HILL_TOP_WIDTH, so a robot turning off the top walks
+    down a slope, never off a drop. Up: the ramp rises from start_x to a 1 m landing (the goal) and falls
+    again past it. Down: the top is the start platform, x in [-1, start_x], with a ramp behind it too."""
     side = min(length, (width - _HILL_TOP_WIDTH) / 2)
     if side <= 0:
         raise ValueError(f"a hill needs width > {_HILL_TOP_WIDTH} m, got {width}")
-    hill = Frustum("hill", ((start_x - 1.0) / 2, 0.0), ((start_x + 1.0) / 2, width / 2 - side), rise,
-                   (length, length, side, side))
-    goal_x = start_x + length + 1.5
+    x0, x1 = (start_x + length, start_x + length + 1.0) if up else (-1.0, start_x)
+    hill = Frustum("hill", ((x0 + x1) / 2, 0.0), ((x1 - x0) / 2, width / 2 - side), rise, (length, length, side, side))
+    goal_x = x0 + 0.5 if up else start_x + length + 1.5
+    extent = (-1.0, x1 + length + 2.0) if up else (-2.0 - length, goal_x + 1.0)
     return dict(boxes=(), cylinders=(), frustums=(hill,), goal=(goal_x, 0.0, 0.0),
-                extent=(-2.0 - length, goal_x + 1.0, -width / 2 - 1.0, width / 2 + 1.0))
+                extent=(*extent, -width / 2 - 1.0, width / 2 + 1.0))
 
 
 def _slope_up(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,
-              descent: bool = False) -> dict:
+              hill: bool = False) -> dict:
     """A ramp (horizontal length `length`) rising at angle_deg to a 2 m landing; goal on the landing.
-    ``descent``: a 1 m landing and a ramp down past it, so walking on past the landing goes down a
-    slope instead of off a cliff."""
-    return _slope(angle_deg, length, width, start_x, up=True, descent=descent)
+    ``hill``: a 1 m landing on top of a hill (``_slope_hill``), so walking on past the landing or turning
+    off the ramp goes down a slope instead of off a cliff."""
+    return _slope(angle_deg, length, width, start_x, up=True, hill=hill)
 
 
 def _slope_down(angle_deg: float = 10.0, length: float = 3.0, width: float = 2.0, start_x: float = 1.5,

@@ -134,7 +134,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
                          "crossed_of": int(far.sum()),
                          # the tile's shape as the terrain built it: stairs down as a pyramid, the others as hills
                          "pyramid": kind == "stairs_down" and tile.get("pyramid", False),
-                         "hill": kind != "stairs_down" and any(tile.get(k, False) for k in ("pyramid", "descent", "hill")),
+                         "hill": kind != "stairs_down" and any(tile.get(k, False) for k in ("pyramid", "hill")),
                          "falls_off_the_edge": int(off_the_edge(kind, tile_xy, tile_scene).sum()),
                          "left_the_tile_ahead": int(left.sum()),
                          "fall_xy_m": np.round(tile_xy, 2).tolist(),  # tile frame: the start at 0, +x ahead

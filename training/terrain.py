@@ -36,14 +36,16 @@ class TerrainConfig:
     # down), where the landing used to end at a drop of the full rise. A robot walking on past the goal
     # fell there: the progress curriculum demoted it for its success, and PPO learnt that climbing ends in
     # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
-    # Slope down becomes a hill (a frustum): its start platform falls away on every side. A robot that walked
-    # down the previous level's tile and on met the back of the platform, a wall of the full rise: teacher
-    # 2950, sent straight down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes; and 17
-    # of teacher 3320's 25 level-2 falls under turning commands were off the platform's sides while it was a
-    # ridge (a box ramp behind, drops beside). The hill's back begins 3.5 m behind its start, in the last
-    # metres of the tile before: that tile's goal lies a metre up it. Its sides fall over 1.35 m, steeper
-    # than its front at a level's angle (15.5 deg beside an 8.5 deg front at level 2 of 5), which is as much
-    # as a 4 m tile holds beside a 1.2 m top.
+    # Both slopes are hills of one convex frustum (sim_hw.scenes.Frustum), which falls away beside the ramp
+    # and the landing too. Slope down's start platform is its top: a robot that walked down the previous
+    # level's tile and on met the back of the platform, a wall of the full rise (teacher 2950, sent straight
+    # down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes), and 17 of teacher 3320's
+    # 25 level-2 falls under turning commands were off the platform's sides while it was a ridge (a box ramp
+    # behind, drops beside). Slope up's box hill still had drops beside its ramp and 1 m landing: 2-5 of
+    # the 3-6 level-2 falls of teachers 3700-3900 there were off them. The slope-down hill's back begins 3.5 m behind its
+    # start, in the last metres of the tile before: that tile's goal lies a metre up it. The sides fall over
+    # 1.35 m, steeper than the front at a level's angle (15.5 deg beside an 8.5 deg front at level 2 of 5),
+    # as much as a 4 m tile holds beside a 1.2 m top.
     hills: bool = False
 
     def validate(self) -> None:
@@ -68,8 +70,6 @@ def level_params(kind: str, level: int, levels: int, tile_width: float, seed: in
         return stairs | {"pyramid": True} if pyramid else stairs
     if kind in ("slope_up", "slope_down"):
         slope = dict(angle_deg=round(2.0 + 13.0 * d, 2), length=2.5, width=width, start_x=1.5)
-        if hills and kind == "slope_up":
-            return slope | {"descent": True}
         if hills:  # the hill's foot reaches 5 cm short of the tiles beside it
             return slope | {"hill": True, "width": tile_width - 0.1}
         return slope

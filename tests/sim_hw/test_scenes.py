@@ -119,16 +119,23 @@ def test_stairs_up_as_a_hill_step_down_past_the_landing_and_beside_it():
         build_scene("stairs_up", n_steps=5, width=3.0, pyramid=True)
 
 
-def test_slope_up_with_a_descent_ramps_down_past_its_landing():
-    s = build_scene("slope_up", angle_deg=10.0, length=2.5, width=3.6, descent=True)
+def test_slope_up_as_a_hill_ramps_down_past_its_landing_and_beside_it():
+    s = build_scene("slope_up", angle_deg=10.0, length=2.5, width=3.9, hill=True)
     rise = 2.5 * TAN10
+    (hill,) = s.frustums
     assert s.height_at(*s.goal[:2]) == pytest.approx(rise) and s.goal[0] == pytest.approx(4.5)
-    x = np.linspace(0.0, 9.0, 1801)
-    h = s.height_at(x, np.zeros_like(x))
-    assert np.abs(np.diff(h)).max() < 0.01  # no step anywhere along the way: up, the 1 m landing, down
+    assert hill.runs == (2.5, 2.5, 1.35, 1.35) and hill.top_half == pytest.approx((0.5, 0.6))
+    xs, ys = np.meshgrid(np.linspace(-1.0, 9.0, 1001), np.linspace(-2.5, 2.5, 501), indexing="ij")
+    h = s.height_at(xs, ys)
+    assert np.abs(np.diff(h, axis=0)).max() < 0.01 and np.abs(np.diff(h, axis=1)).max() < 0.01  # no step anywhere
     np.testing.assert_allclose(s.height_at(5.0 + np.array([0.5, 1.25, 2.0]), 0.0), rise * np.array([0.8, 0.5, 0.2]),
                                atol=1e-12)
-    assert h[-1] == 0.0 and s.extent[1] >= 7.5
+    np.testing.assert_allclose(s.height_at(1.5 + np.array([0.0, 1.25, 2.5]), 0.0), rise * np.array([0.0, 0.5, 1.0]),
+                               atol=1e-12)
+    assert s.height_at(4.5, 1.275) == pytest.approx(rise / 2)  # beside the landing: half way down its side
+    assert s.height_at(0.0, 0.0) == 0.0 and s.extent[1] >= 7.5
+    plain = build_scene("slope_up", angle_deg=10.0, length=2.5, width=3.6)
+    assert plain.height_at(4.5, 1.8 + 1e-6) == 0.0 and plain.height_at(6.0 + 1e-6, 0.0) == 0.0  # the drops it replaces
 
 
 def test_slope_down_as_a_hill_falls_away_on_every_side_without_a_step():
@@ -154,8 +161,6 @@ def test_slope_down_as_a_hill_falls_away_on_every_side_without_a_step():
     with pytest.raises(ValueError, match="hill needs width"):
         build_scene("slope_down", width=1.2, hill=True)
     with pytest.raises(ValueError, match="no parameter"):
-        build_scene("slope_up", hill=True)
-    with pytest.raises(ValueError, match="descent"):
         build_scene("slope_down", descent=True)
 
 

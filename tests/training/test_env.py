@@ -107,7 +107,7 @@ def test_pyramid_stairs_replace_the_stairs_down_tiles_only_and_ship_in_the_teach
     assert all(PRESETS[p]["env"]["terrain"].pyramid_stairs for p in ("cpu", "paper"))
 
 
-def test_hills_replace_the_up_tiles_and_slope_down_only_and_ship_in_the_teacher_presets():
+def test_hills_replace_the_up_tiles_and_the_slopes_only_and_ship_in_the_teacher_presets():
     from training.teacher import PRESETS
 
     cliffs, hills = (TerrainGrid.build(TerrainConfig(levels=3, hills=h)) for h in (False, True))
@@ -123,7 +123,11 @@ def test_hills_replace_the_up_tiles_and_slope_down_only_and_ship_in_the_teacher_
             x, y = cliffs.origins[lvl, down] + dxy
             assert cliffs.scene.height_at(x, y) == 0.0 and 0.0 < hills.scene.height_at(x, y) < top
         assert hills.scene.height_at(*(hills.origins[lvl, down] + (0.0, 2.0))) == 0.0  # the row beside is untouched
-    assert len(hills.scene.frustums) == 3 and not cliffs.scene.frustums
+    assert len(hills.scene.frustums) == 6 and not cliffs.scene.frustums  # both slopes, three levels each
+    slope_up = cliffs.cfg.types.index("slope_up")
+    for side in (1.9, -1.9):  # beside the landing: a drop before, a slope down now
+        x, y = cliffs.goals[2, slope_up] + (0.0, side)
+        assert cliffs.scene.height_at(x, y) == 0.0 and hills.scene.height_at(x, y) > 0.0
     assert hills.scene.extent[0] < cliffs.scene.extent[0]  # level 0's back slope reaches behind the grid's old edge
     assert np.array_equal(cliffs.origins, hills.origins)
     changed = (*up, down)
