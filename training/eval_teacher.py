@@ -66,7 +66,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg = env_config(preset, seed + t, nthread)
         # one terrain type per grid (as ``training.evaluate`` does): in the training grid a robot that
         # wandered sideways off its tile met the 9-10 cm side edges of the neighbouring stairs and ramps;
-        # and the levels twice as far apart: a slope-down ridge's ramp up begins 3.5 m behind its start,
+        # and the levels twice as far apart: a slope-down hill's back begins 3.5 m behind its start,
         # which in the training grid is 1 m short of the goal of the tile before
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0, type_weights=None,
                       terrain=replace(cfg.terrain, types=(kind,), tile_length=2 * cfg.terrain.tile_length),

@@ -42,10 +42,10 @@ class TerrainConfig:
     # down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes), and 17 of teacher 3320's
     # 25 level-2 falls under turning commands were off the platform's sides while it was a ridge (a box ramp
     # behind, drops beside). Slope up's box hill still had drops beside its ramp and 1 m landing: 2-5 of
-    # the 3-6 level-2 falls of teachers 3700-3900 there were off them. The slope-down hill's back begins 3.5 m behind its
-    # start, in the last metres of the tile before: that tile's goal lies a metre up it. The sides fall over
-    # 1.35 m, steeper than the front at a level's angle (15.5 deg beside an 8.5 deg front at level 2 of 5),
-    # as much as a 4 m tile holds beside a 1.2 m top.
+    # the 3-6 level-2 falls of teachers 3700-3900 there were off them. The slope-down hill's back begins
+    # 3.5 m behind its start, in the last metres of the tile before: that tile's goal lies a metre up it.
+    # The sides fall over 1.35 m, steeper than the front at a level's angle (15.5 deg beside an 8.5 deg
+    # front at level 2 of 5), as much as a 4 m tile holds beside a 1.2 m top.
     hills: bool = False
 
     def validate(self) -> None:
@@ -111,7 +111,7 @@ class TerrainGrid:
         cyls: list[Cylinder] = []
         hills: list[Frustum] = []
         origins = np.zeros((cfg.levels, len(cfg.types), 2))
-        x_min = -2.0  # or farther back, where a tile's own extent reaches behind its start (a ridge's ramp up)
+        x_min = -2.0  # or farther back, where a tile's own extent reaches behind its start (a slope-down hill's back)
         goals = np.zeros_like(origins)
         for t, kind in enumerate(cfg.types):
             for lvl in range(cfg.levels):

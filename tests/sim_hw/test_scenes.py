@@ -152,7 +152,8 @@ def test_slope_down_as_a_hill_falls_away_on_every_side_without_a_step():
     np.testing.assert_allclose(s.height_at(np.array([-1.0, -2.25, -3.5, 2.75]), 0.0), rise * np.array([1, 0.5, 0, 0.5]),
                                atol=1e-12)
     # beside the top the sides fall over 1.35 m; at a corner the steeper of the two sides governs
-    np.testing.assert_allclose(s.height_at(0.0, np.array([0.6, 1.275, -1.95])), rise * np.array([1, 0.5, 0]), atol=1e-12)
+    np.testing.assert_allclose(s.height_at(0.0, np.array([0.6, 1.275, -1.95])), rise * np.array([1, 0.5, 0]),
+                               atol=1e-12)
     assert s.height_at(2.75, 1.275) == pytest.approx(rise * 0.5)  # 0.5 of both runs: the same height
     assert s.height_at(2.0, 1.275) == pytest.approx(rise * 0.5) and s.height_at(2.75, 0.9) == pytest.approx(rise * 0.5)
     assert s.extent[0] <= -3.5 - 1.0 and s.extent[2] <= -1.95
