@@ -483,16 +483,15 @@ class Scene:
         <compiler angle=...>; cylinders sit at mid-height with size (radius, half-height); frustums are
         the meshes of ``mjcf_assets`` at the world origin.
         """
-        fmt = _fmt
         lines = []
         for b in self.boxes:
-            rot = "" if not any(b.euler) else f' quat="{fmt(euler_to_quat(b.euler))}"'
-            lines.append(f'<geom name="{b.name}" class="{b.kind}" type="box" pos="{fmt(b.center)}" '
-                         f'size="{fmt(b.half_size)}"{rot}/>')
+            rot = "" if not any(b.euler) else f' quat="{_fmt(euler_to_quat(b.euler))}"'
+            lines.append(f'<geom name="{b.name}" class="{b.kind}" type="box" pos="{_fmt(b.center)}" '
+                         f'size="{_fmt(b.half_size)}"{rot}/>')
         for c in self.cylinders:
             pos = (*c.center, c.base_z + c.height / 2)
-            lines.append(f'<geom name="{c.name}" class="{c.kind}" type="cylinder" pos="{fmt(pos)}" '
-                         f'size="{fmt((c.radius, c.height / 2))}"/>')
+            lines.append(f'<geom name="{c.name}" class="{c.kind}" type="cylinder" pos="{_fmt(pos)}" '
+                         f'size="{_fmt((c.radius, c.height / 2))}"/>')
         for f in self.frustums:
             lines.append(f'<geom name="{f.name}" class="{f.kind}" type="mesh" mesh="{f.name}"/>')
         return "\n".join(lines)

@@ -167,7 +167,7 @@ def test_slope_down_as_a_hill_falls_away_on_every_side_without_a_step():
 
 def test_a_hill_in_mujoco_is_where_its_heights_say():
     """The frustum's convex mesh, compiled by MuJoCo, meets downward rays at height_at, corners and foot
-    included (MuJoCo re-centres meshes on their centroid; the geom must put it back)."""
+    included: a mesh geom without pos/quat keeps its vertices where mjcf_assets wrote them."""
     s = build_scene("slope_down", angle_deg=12.0, length=2.0, width=3.4, hill=True)
     xml = (f'<mujoco><asset>{s.mjcf_assets()}</asset><default><default class="terrain"/></default><worldbody>'
            f'<geom name="floor" type="plane" size="10 10 .1"/>{s.mjcf_worldbody()}</worldbody></mujoco>')
