@@ -78,6 +78,13 @@ class DWAConfig:
     # into the turn-in-place fallback, which left 17 % of sandbox runs circling short of the goal.
     full_speed_bearing: float = math.pi / 4
     turning_speed: float = 0.3
+    # A goal further than this behind on the right is treated as on the left (mirrored in the robot's
+    # frame for the heading, speed and fallback terms; obstacles are untouched), so a robot facing away
+    # always turns left to it. Directly behind, left and right score alike and the choice followed the
+    # sign of a near-zero y: a student fitted with MSE to those labels averaged the two turns to none and
+    # walked away from the goal (6 of 32 robots spawned facing away, level-1 obstacle field, student
+    # from teacher 3700). π disables it.
+    behind_bearing: float = 3 * math.pi / 4
     goal_tolerance: float = 0.2
     stall_speed: float = 0.06  # best command and current speed both below this: blocked, turn in place
 
@@ -101,6 +108,8 @@ class DWAConfig:
             raise ValueError(f"need n_v, n_omega >= 1, got {self.n_v}, {self.n_omega}")
         if self.full_speed_bearing >= math.pi / 2:
             raise ValueError(f"DWAConfig.full_speed_bearing must be < π/2, got {self.full_speed_bearing}")
+        if not math.pi / 2 < self.behind_bearing <= math.pi:
+            raise ValueError(f"DWAConfig.behind_bearing must be in (π/2, π], got {self.behind_bearing}")
         if self.fov > _TWO_PI:
             raise ValueError(f"DWAConfig.fov must be <= 2π, got {self.fov}")
 
@@ -167,6 +176,7 @@ class DWA:
 
         # Robot frame: x forward, y left.
         ox, oy, gx, gy = self._to_robot_frame(pose, obstacles, goal)
+        gy = torch.where(torch.atan2(gy, gx) < -cfg.behind_bearing, -gy, gy)  # right behind: turn left
         r = torch.where(obstacle_mask, obstacles[..., 2], 0.0)
         near = torch.hypot(ox, oy) - r < cfg.robot_radius + cfg.near_range
         valid = obstacle_mask & (self._in_fov(ox, oy, r) | near)
