@@ -80,11 +80,13 @@ class DWAConfig:
     turning_speed: float = 0.3
     # A goal further than this behind on the right is treated as on the left (mirrored in the robot's
     # frame for the heading, speed and fallback terms; obstacles are untouched), so a robot facing away
-    # always turns left to it. Directly behind, left and right score alike and the choice followed the
-    # sign of a near-zero y: a student fitted with MSE to those labels averaged the two turns to none and
-    # walked away from the goal (6 of 32 robots spawned facing away, level-1 obstacle field, student
-    # from teacher 3700). π disables it.
-    behind_bearing: float = 3 * math.pi / 4
+    # always turns left to it. Directly behind, left and right score alike and the choice follows the
+    # sign of a near-zero y, labels an MSE student may average to no turn: the Stage-1 student from
+    # teacher 3700 at round 1640 walked straight away from the goal in 6 of 32 spawns facing away (at
+    # round 1840, on the same labels, none did). π, the default, disables it: 200 DAgger rounds on 3π/4
+    # labels (1841-2040) gave a student no better (level-1 obstacle fields, 64 robots: 59 % arrived,
+    # round 1840 63 %), so it stays an option until a student is shown to gain from it.
+    behind_bearing: float = math.pi
     goal_tolerance: float = 0.2
     stall_speed: float = 0.06  # best command and current speed both below this: blocked, turn in place
 

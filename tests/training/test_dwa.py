@@ -306,19 +306,19 @@ def test_a_robot_facing_away_from_its_goal_turns_on_a_tight_arc():
     assert bool(reached.all()) and float(lateral.max()) < 1.5, lateral
 
 
-def test_a_goal_behind_is_always_turned_to_on_the_left():
-    """Goal 5 m ahead; the robot faces away from it by 170° either way, by 120° to the right and left of
-    the goal, and by 150° either way with behind_bearing = π (disabled): the first two turn left (a robot
-    facing away turns the same way whichever side the goal is a hair to), the 120° ones turn towards the
-    goal, and without the rule the choice follows the side again."""
+def test_behind_bearing_turns_left_to_a_goal_behind():
+    """behind_bearing 3π/4, goal 5 m ahead; the robot faces away from it by 170° either way and by 120° to
+    the right and left of the goal: the first two turn left (a robot facing away turns the same way
+    whichever side the goal is a hair to), the 120° ones towards the goal. With the default (π, off) the
+    170° ones turn towards the goal's side again."""
     yaw = torch.tensor([math.pi - 0.17, -(math.pi - 0.17), 2.1, -2.1])
     pose = torch.zeros(4, 3)
     pose[:, 2] = yaw  # goal bearing = -yaw
     goal, none = torch.tensor([[5.0, 0.0]]).expand(4, 2), torch.zeros(4, 0, 3)
-    _, w = DWA(CFG)(pose, torch.zeros(4, 2), goal, none, torch.zeros(4, 0, dtype=torch.bool))
+    _, w = DWA(DWAConfig(behind_bearing=3 * math.pi / 4))(pose, torch.zeros(4, 2), goal, none,
+                                                          torch.zeros(4, 0, dtype=torch.bool))
     assert [math.copysign(1, float(x)) for x in w] == [1, 1, -1, 1], w
-    _, w = DWA(DWAConfig(behind_bearing=math.pi))(pose[:2], torch.zeros(2, 2), goal[:2], none[:2],
-                                                  torch.zeros(2, 0, dtype=torch.bool))
+    _, w = DWA(CFG)(pose[:2], torch.zeros(2, 2), goal[:2], none[:2], torch.zeros(2, 0, dtype=torch.bool))
     assert [math.copysign(1, float(x)) for x in w] == [-1, 1], w
     with pytest.raises(ValueError, match="behind_bearing"):
         DWAConfig(behind_bearing=math.pi / 2)
