@@ -61,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--physics", choices=PHYSICS, default="rollout",
                    help="training's physics, or the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow)")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
+    tb = sub.add_parser("table", help="one Table 1 from several evaluations (ours, each ablation that was run)")
+    tb.add_argument("--row", nargs=2, action="append", metavar=("NAME", "EVAL_JSON"), required=True,
+                    help="a row: its name and a guidewalk-train eval's eval.json (repeat, in table order)")
+    tb.add_argument("--out", type=Path, required=True, help="markdown file (a .json beside it)")
     args = p.parse_args(argv)
     if args.cmd == "teacher":
         from training.teacher import train_teacher
@@ -101,6 +105,13 @@ def main(argv: list[str] | None = None) -> int:
         except (ContractError, ValueError) as e:
             p.error(str(e))
         print(table([result]))
+    elif args.cmd == "table":
+        from training.evaluate import write_table
+
+        try:
+            print(write_table([(name, Path(path)) for name, path in args.row], args.out))
+        except ValueError as e:
+            p.error(str(e))
     return 0
 
 

@@ -244,9 +244,38 @@ def outcome_table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+TABLE_KEYS = ("T", "NSR", "PO", *TERRAIN_TYPES)
+
+
+def read_result(path: Path) -> dict:
+    """One ``eval.json``, checked for the Table-1 figures (a run cut short has none of them)."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable eval.json ({e})") from None
+    missing = [k for k in TABLE_KEYS if not isinstance(result, dict) or k not in result]
+    if missing:
+        raise ValueError(f"{path}: no {', '.join(missing)}: not a finished guidewalk-train eval")
+    return result
+
+
+def write_table(rows: list[tuple[str, Path]], out: Path) -> str:
+    """Table 1 with one row per (name, eval.json), in that order, then the paper's: ``out`` (markdown) and
+    ``out`` with .json (the rows' figures and where they came from)."""
+    results = [read_result(path) | {"name": name, "source": str(path)} for name, path in rows]
+    levels = sorted({(r.get("level"), r.get("envs")) for r in results}, key=str)
+    scope = "; ".join(f"level {lv}, {n} robots per scene" for lv, n in levels)
+    md = f"Rows from {len(results)} evaluations ({scope}).\n\n" + table(results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(md)
+    out.with_suffix(".json").write_text(json.dumps(
+        [{k: r.get(k) for k in ("name", "source", "level", "envs", "seed", *TABLE_KEYS)} for r in results], indent=1))
+    return md
+
+
 def table(results: list[dict], with_paper: bool = True) -> str:
     """Markdown in the layout of the paper's Table 1 (T, NSR, PO on obstacles; TSR per terrain)."""
-    cols = ["T", "NSR", "PO", *TERRAIN_TYPES]
+    cols = TABLE_KEYS
     head = "| Method | T (s) | NSR (%) | PO (m) | " + " | ".join(f"{c} TSR (%)" for c in TERRAIN_TYPES) + " |"
     lines = [head, "|" + "---|" * (len(cols) + 1)]
     rows = [(r["name"], r) for r in results] + ([("GuideWalk (paper)", PAPER_TABLE1)] if with_paper else [])

@@ -37,11 +37,19 @@ def test_walk_is_refused_without_a_trained_policy(hil, wait_for):
 
 
 def test_estop_damps_within_one_tick(hil, wait_for):
+    """The tick count is taken where the fault is raised, in the control thread: read after the wait, it
+    also counted the ticks this thread slept through on a loaded box."""
     assert hil.loop.state.mode == Mode.STAND.value
-    ticks = hil.loop.state.ticks
-    hil.loop.estop()
-    wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 1, "DAMP")
-    assert hil.loop.state.ticks - ticks <= 1
+    raised, report = [], hil.loop.on_event
+    hil.loop.on_event = lambda kind, data: (raised.append((kind, hil.loop.state.ticks)), report(kind, data))
+    try:
+        ticks = hil.loop.state.ticks
+        hil.loop.estop()
+        wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 1, "DAMP")
+    finally:
+        hil.loop.on_event = report
+    fault_ticks = [t for kind, t in raised if kind == "fault"]
+    assert fault_ticks and fault_ticks[0] - ticks <= 1, raised
     assert float(np.max(hil.loop._last_cmd.kp)) == 0.0
     assert "e-stop" in hil.loop.state.faults
 

@@ -1,10 +1,13 @@
 """The paper's evaluation metrics on hand-made trajectories with known answers."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+import pytest
 
+from training.cli import main
 from training.evaluate import table
 from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, outcomes,
                               terrain_success_rate, trajectory_smoothness)
@@ -78,3 +81,29 @@ def test_table_has_the_paper_layout():
     assert lines[0].startswith("| Method | T (s) | NSR (%) | PO (m) | flat TSR (%)")
     assert lines[2] == "| ours | 12.00 | 50.0 | 0.50 | 90.0 | -- | -- | -- | -- | -- |"
     assert lines[3].startswith("| GuideWalk (paper) | 15.51 | 99.0 | 0.65 | 100.0")
+
+
+def test_table_command_writes_the_rows_in_order_and_refuses_an_unfinished_eval(tmp_path, capsys):
+    def result(nsr: float) -> dict:
+        return {"name": "ours", "level": 1, "envs": 256, "T": 8.0, "NSR": nsr, "PO": 0.6,
+                "flat": 100.0, "stairs_up": 90.0, "stairs_down": 80.0, "slope_up": 70.0, "slope_down": 60.0, "beam": 50.0}
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(result(82.0)))
+    b.write_text(json.dumps(result(75.5)))
+    out = tmp_path / "t" / "table.md"
+    assert main(["table", "--row", "w/o Stage 2", str(a), "--row", "ours", str(b), "--out", str(out)]) == 0
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| ") and "Method" not in line]
+    assert rows[0] == "| w/o Stage 2 | 8.00 | 82.0 | 0.60 | 100.0 | 90.0 | 80.0 | 70.0 | 60.0 | 50.0 |"
+    assert rows[1].startswith("| ours | 8.00 | 75.5 |") and rows[2].startswith("| GuideWalk (paper) |")
+    assert [r["name"] for r in json.loads(out.with_suffix(".json").read_text())] == ["w/o Stage 2", "ours"]
+    capsys.readouterr()
+    unfinished = {k: v for k, v in result(80.0).items() if k != "beam"}
+    b.write_text(json.dumps(unfinished))
+    with pytest.raises(SystemExit):
+        main(["table", "--row", "ours", str(b), "--out", str(out)])
+    assert "no beam: not a finished guidewalk-train eval" in capsys.readouterr().err
+    b.write_text('{"NSR": 8')  # truncated
+    with pytest.raises(SystemExit):
+        main(["table", "--row", "ours", str(b), "--out", str(out)])
+    assert "not a readable eval.json" in capsys.readouterr().err
