@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import gc
 import json
 import logging
 import signal
@@ -26,7 +25,7 @@ from drivers.robot import ROBOT
 from runtime.clock import Clock, ClockStopped, SimClock, WallClock
 from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config,
                             with_desktop_rig)
-from runtime.control import ControlLoop, Goal
+from runtime.control import ControlLoop, Goal, freeze_startup_heap
 from runtime.state_machine import NO_POLICY, Mode
 from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 
@@ -145,11 +144,7 @@ class Run:
         self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
         self.teleop_session = open_session(listen=[self.teleop_endpoint])
         bus, imu, extero, pose_src, parts, keys = self.open_sim(policy) if args.sim else self.open_robot()
-        # everything allocated so far (torch, zenoh, numpy) goes to the permanent generation, so a later
-        # full collection never walks it. Before the drivers start: a collection this size holds the GIL
-        # ~100 ms, longer than the CAN motors' 50 ms command timeout
-        gc.collect()
-        gc.freeze()
+        freeze_startup_heap()
         try:
             for part in parts:
                 part.start()

@@ -12,6 +12,7 @@ High-rate I/O lives in the drivers' own threads; this thread only reads their la
 """
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -32,6 +33,19 @@ from runtime.state_machine import Mode, StateMachine
 from runtime.timing import TickStats
 
 log = logging.getLogger(__name__)
+
+
+def freeze_startup_heap() -> None:
+    """Move everything allocated so far (torch, zenoh, numpy, MuJoCo) to the permanent generation.
+
+    A full collection walks every tracked object while holding the GIL, which stops the control
+    thread and the CAN threads with it: ~100-200 ms in a process of a few 100 k objects, longer than
+    the CAN motors' 50 ms command timeout and most of a watchdog's max age. Frozen objects are never
+    walked again, so later collections only see what the loop itself allocates. Call it once the
+    process is built and before the drivers start.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 class ImuSource(Protocol):

@@ -103,7 +103,7 @@ class Hil:
         from drivers.robot import ROBOT
         from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
         from runtime.config import config_from_dict
-        from runtime.control import ControlLoop
+        from runtime.control import ControlLoop, freeze_startup_heap
         from runtime.sim_link import start_emulator
 
         self.cfg = config_from_dict(rig.config, "the HIL rig")
@@ -121,6 +121,7 @@ class Hil:
         else:
             self.bus = ZenohJointBus(self.link.session, keys)
         self.imu, self.gt = ZenohImu(self.link.session, keys), ZenohGroundTruthPose(self.link.session, keys)
+        freeze_startup_heap()  # as guidewalk-run does: pytest's own heap must not stall the loop and CAN threads
         for p in (self.bus, self.imu, self.gt):
             p.start()
         self.events: list[tuple[str, dict]] = []

@@ -67,3 +67,24 @@ def test_killed_emulator_is_detected_as_stale_joints_and_damps(hil_factory, wait
     age_ms = float(re.search(r"joint_state (\d+) ms", fault).group(1))
     # detected at the first tick past the max age (the message rounds to whole ms): <= max age + one 20 ms tick
     assert max_age * 1e3 - 1 <= age_ms <= max_age * 1e3 + 20 + 5, fault
+
+
+def test_a_frozen_startup_heap_is_not_walked_by_later_full_collections():
+    import gc
+
+    from runtime.control import freeze_startup_heap
+
+    def full_collection_s() -> float:  # this thread's CPU time: the other threads and processes do not count
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.thread_time()
+            gc.collect()
+            best = min(best, time.thread_time() - t0)
+        return best
+
+    ballast = [[i] for i in range(300_000)]  # a built process: torch, zenoh, MuJoCo, numpy objects
+    before = full_collection_s()
+    freeze_startup_heap()
+    after = full_collection_s()
+    assert gc.get_freeze_count() >= len(ballast)
+    assert after < 0.5 * before, (before, after)
