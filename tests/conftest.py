@@ -13,6 +13,16 @@ from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session,
 from runtime.config import DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS
 
 
+@pytest.fixture(autouse=True)
+def _frozen_heap() -> None:
+    """Each test starts with pytest's heap so far frozen (``runtime.control.freeze_startup_heap``, as
+    ``guidewalk-run`` does at startup): a full collection of a few 100 k objects holds the GIL for
+    100-350 ms, which stalls a test's real-time threads (50 Hz loop, CAN cycle, emulated motors' timeout)."""
+    from runtime.control import freeze_startup_heap
+
+    freeze_startup_heap()
+
+
 def _wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not pred():
