@@ -308,8 +308,11 @@ class Run:
                 loop.request("walk", f"teleop goal from {req.client}")
                 return True, "goal set"
             if req.op == "cancel":
+                halt_end = f"STAND once still (at most {self.cfg.halt_s:g} s)"
                 if loop.halt(f"cancel from {req.client}"):  # walks to a stop first: STAND at speed falls
-                    return True, f"goal cancelled: halting, STAND once still (at most {self.cfg.halt_s:g} s)"
+                    return True, f"goal cancelled: halting, {halt_end}"
+                if loop.halting:  # a second cancel must not cut the halt short: 'stand' does that on purpose
+                    return True, f"already halting: {halt_end}; 'stand' stands at once"
                 loop.set_goal(None)
                 loop.request("stand", f"cancel from {req.client}")
                 return True, "goal cancelled"

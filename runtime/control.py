@@ -167,12 +167,18 @@ class ControlLoop:
     def halt(self, reason: str) -> bool:
         """Stop walking the way the policy stops at a goal: from the next tick the goal is where the robot
         is, and the loop STANDs once it stands still (``halt_speed_m_s``, ``halt_turn_rad_s``), or ``halt_s``
-        later. False, and nothing changes, when no goal is being walked."""
+        later. False, and nothing changes, when no goal is being walked or it is already halting."""
         with self._goal_lock:
-            if self._goal is None or self._goal.halt is not None:
+            if self._goal is None or self._goal.halt is not None or self._halt_reason is not None:
                 return False
             self._halt_reason = reason
             return True
+
+    @property
+    def halting(self) -> bool:
+        """A halt is asked for or under way (the loop STANDs when it ends)."""
+        with self._goal_lock:
+            return self._halt_reason is not None or (self._goal is not None and self._goal.halt is not None)
 
     def start(self) -> None:
         self.clock.attach()  # before the thread runs: a simulated clock must not move on without it

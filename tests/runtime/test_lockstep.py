@@ -10,6 +10,7 @@ import time
 import pytest
 
 from drivers.zenoh_link import free_port, loopback_endpoint
+from runtime import teleop_cli
 from runtime.clock import ClockStopped, SimClock
 
 
@@ -119,8 +120,9 @@ def test_a_spent_time_budget_halts_the_walk_and_stands_without_falling(tmp_path)
     assert modes == {"STAND"}, modes  # from the halt's end to the run's
 
 
-def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
-    """A goal and then a cancel from the teleop client: the cancel lands while the walk is on."""
+def test_teleop_cancel_halts_a_walk_in_progress(tmp_path, capsys):
+    """A goal and then a cancel from the teleop client: the cancel lands while the walk is on; a second one
+    while it halts leaves the halt alone."""
     endpoint = loopback_endpoint(free_port())
     out = tmp_path / "run"
     run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--seed", "0", "--scene",
@@ -139,6 +141,9 @@ def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
         assert goal.returncode == 0, goal.stdout + goal.stderr
         cancel = subprocess.run([*teleop, "cancel"], capture_output=True, text=True, timeout=90)
         assert cancel.returncode == 0 and "halting" in cancel.stdout, cancel.stdout + cancel.stderr
+        # a second cancel, in this process (no interpreter start): the halt goes on, and the reply says so
+        assert teleop_cli.main(["--endpoint", endpoint, "--timeout", "60", "--client", "again", "cancel"]) == 0
+        assert "accepted: already halting" in capsys.readouterr().out
         run.wait(timeout=180)
     finally:
         if run.poll() is None:

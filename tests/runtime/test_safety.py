@@ -144,3 +144,16 @@ def test_consecutive_overruns_damp():
     assert loop.state.mode == Mode.DAMP.value
     assert any("consecutive overruns" in f for f in loop.state.faults)
     assert loop.stats.overruns >= 3
+
+
+def test_a_halt_is_asked_for_once_per_goal_and_a_second_one_changes_nothing():
+    from runtime.control import Goal
+
+    loop = ControlLoop(RuntimeConfig(), _SlowBus(), _Imu())  # never started: only the slow side's API
+    assert not loop.halt("cancel a") and not loop.halting  # no goal, nothing to halt
+    loop.set_goal(Goal(5.0, 0.0, 0.0, 14.0, 0.0))
+    assert not loop.halting
+    assert loop.halt("cancel a") and loop.halting
+    assert not loop.halt("cancel b") and loop.halting  # the first halt's reason stands
+    loop.set_goal(None)
+    assert not loop.halting
