@@ -91,7 +91,9 @@ class DAgger:
         self.round_index = 0
         self.update_times: list[float] = []
 
-    def round(self) -> dict[str, float]:
+    def round(self) -> dict[str, float | None]:
+        """One DAgger round; ``success``/``collision`` are the rates of the episodes that ended in it
+        (None when none did: short rounds often end none)."""
         env, cfg = self.env, self.cfg
         beta = max(0.0, 1.0 - self.round_index / max(1, cfg.teacher_rounds))
         teacher_envs = torch.as_tensor(self.dataset.rng.random(env.num_envs) < beta)[:, None]
@@ -110,7 +112,7 @@ class DAgger:
         loss, guidance_loss = self._fit()
         self.round_index += 1
         return {"loss": loss, "guidance_loss": guidance_loss, "beta": beta, "dataset": float(self.dataset.size),
-                **{k: float(np.mean(v)) if v else float("nan") for k, v in stats.items()}}
+                **{k: float(np.mean(v)) if v else None for k, v in stats.items()}}
 
     def _fit(self) -> tuple[float, float]:
         """Action MSE and guidance MSE, each averaged over the round's minibatch steps."""
@@ -157,7 +159,8 @@ def run_dagger(dagger: DAgger, out: Path, rounds: int, checkpoint_every: int = 5
         history.append({"round": dagger.round_index, **stats})
         bar.update(1)
         bar.set_postfix_str(f"loss {stats['loss']:.4f} guidance {stats['guidance_loss']:.4f} "
-                            f"success {stats['success']:.2f} data {int(stats['dataset'])}")
+                            f"success {'-' if stats['success'] is None else format(stats['success'], '.2f')} "
+                            f"data {int(stats['dataset'])}")
         if dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds:
             atomic_torch_save(dagger.state_dict(), ckpt)
             with open(out / "stage1_log.jsonl", "a") as f:

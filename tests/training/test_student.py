@@ -265,7 +265,12 @@ def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_p
     assert prov["stage1_rounds"] == 2 and prov["stage2_iterations"] == 2
     assert prov["update_time_s"]["dagger_minibatch_s"] > 0 and prov["update_time_s"]["ppo_bc_minibatch_s"] > 0
     assert (tmp_path / "run" / "stage1.pt").exists() and (tmp_path / "run" / "stage2.pt").exists()
-    logged = [json.loads(line) for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
+    def strict(token: str):
+        raise AssertionError(f"{token} in the log: not JSON")
+
+    logged = [json.loads(line, parse_constant=strict)
+              for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
+    assert all(r["success"] is None or 0.0 <= r["success"] <= 1.0 for r in logged)
     assert [r["beta"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
     assert logged[1]["dataset"] > logged[0]["dataset"]  # aggregated, not replaced
 
