@@ -17,7 +17,6 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import numpy as np
 import zenoh
 
 from drivers import wire
@@ -150,21 +149,6 @@ class RateLimiter:
             self._last = {c: t for c, t in self._last.items() if now - t < self.min_interval_s}
 
 
-def json_safe(obj: Any) -> Any:
-    """Status content as strict JSON: numpy values to Python, NaN/inf to null."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 @dataclass(eq=False)  # identity: pending.remove() must take out this very query
 class _Incoming:
     query: zenoh.Query
@@ -279,7 +263,7 @@ class TeleopServer:
             return
         try:
             if req.op == "status":
-                self._reply(item, req.op, req.seq, None, "ok", {"status": json_safe(self._status())})
+                self._reply(item, req.op, req.seq, None, "ok", {"status": wire.json_safe(self._status())})
                 return
             ok, reason = self._handle(req)
         except Exception as e:
@@ -321,7 +305,7 @@ class TeleopServer:
         while not self._stop.wait(max(0.0, due - time.monotonic())):
             due = max(due + self._period, time.monotonic())  # no catch-up bursts after a stall
             try:
-                msg = wire.JsonMsg(wire.MsgType.STATUS, json_safe(self._status()))
+                msg = wire.JsonMsg(wire.MsgType.STATUS, wire.json_safe(self._status()))
                 self._publisher.put(wire.encode(msg, self._status_seq.next()))
             except Exception as e:  # a bad status() must not stop the stream for good
                 with self._lock:

@@ -26,6 +26,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
+from drivers import wire
 from sim_hw.scenes import Scene, build_scene
 from training.composite_teacher import TeacherCheckpoint
 from training.env import KuavoLocoEnv
@@ -163,8 +164,7 @@ def run(checkpoint: Path, preset: str, episodes: int, level: int, seed: int, out
     print(table)
     out = out or checkpoint.with_name("eval_teacher.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"checkpoint": str(checkpoint), "preset": preset, "seed": seed, "robot": robot,
-                               "results": results},
-                              indent=2))
+    out.write_text(json.dumps(wire.json_safe({"checkpoint": str(checkpoint), "preset": preset, "seed": seed,
+                                              "robot": robot, "results": results}), indent=2))
     out.with_suffix(".md").write_text(table + "\n")
     return results

@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
+from drivers import wire
 from drivers.robot import ROBOT
 from policy.export import LoadedPolicy, load_policy
 from sim_hw.mjcf import home_qpos
@@ -194,7 +195,7 @@ def evaluate(policy_path: Path, envs: int = 64, seed: int = 0, level: int = 1, o
     result["trajectories"] = trajectory_figure(subject, seed, level, out, physics=physics) if out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "eval.json").write_text(json.dumps(result, indent=1, default=str))
+        (out / "eval.json").write_text(json.dumps(wire.json_safe(result), indent=1))  # NaN (no success) -> null
         scope = (f"Level {level} of {EVAL_LEVELS} (difficulty {difficulty(level):.2f}), {envs} robots per scene, "
                  f"seed {seed}, {physics} physics.\n\n")
         (out / "eval.md").write_text(scope + table([result]) + "\n" + outcome_table(result))
@@ -268,8 +269,8 @@ def write_table(rows: list[tuple[str, Path]], out: Path) -> str:
     md = f"Rows from {len(results)} evaluations ({scope}).\n\n" + table(results)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)
-    out.with_suffix(".json").write_text(json.dumps(
-        [{k: r.get(k) for k in ("name", "source", "level", "envs", "seed", *TABLE_KEYS)} for r in results], indent=1))
+    out.with_suffix(".json").write_text(json.dumps(wire.json_safe(
+        [{k: r.get(k) for k in ("name", "source", "level", "envs", "seed", *TABLE_KEYS)} for r in results]), indent=1))
     return md
 
 

@@ -97,6 +97,11 @@ def test_table_command_writes_the_rows_in_order_and_refuses_an_unfinished_eval(t
     assert rows[0] == "| w/o Stage 2 | 8.00 | 82.0 | 0.60 | 100.0 | 90.0 | 80.0 | 70.0 | 60.0 | 50.0 |"
     assert rows[1].startswith("| ours | 8.00 | 75.5 |") and rows[2].startswith("| GuideWalk (paper) |")
     assert [r["name"] for r in json.loads(out.with_suffix(".json").read_text())] == ["w/o Stage 2", "ours"]
+    b.write_text(json.dumps(result(0.0) | {"T": float("nan"), "PO": float("nan")}))  # no arrival: NaN, as older evals wrote
+    assert main(["table", "--row", "none arrived", str(b), "--out", str(out)]) == 0
+    assert "| none arrived | -- | 0.0 | -- | 100.0 |" in out.read_text()
+    strict = json.loads(out.with_suffix(".json").read_text(), parse_constant=lambda t: pytest.fail(f"{t}: not JSON"))
+    assert strict[0]["T"] is None and strict[0]["NSR"] == 0.0
     capsys.readouterr()
     unfinished = {k: v for k, v in result(80.0).items() if k != "beam"}
     b.write_text(json.dumps(unfinished))

@@ -19,6 +19,11 @@ from training.teacher import train_teacher
 from training.terrain import TerrainConfig
 
 
+def _not_json(token: str):
+    """``json.loads(parse_constant=...)``: NaN and Infinity are Python's extension, not JSON."""
+    raise AssertionError(f"{token} in a file meant to be JSON")
+
+
 @pytest.fixture(scope="module")
 def teacher_ckpt(tmp_path_factory):
     torch.set_num_threads(1)
@@ -265,10 +270,7 @@ def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_p
     assert prov["stage1_rounds"] == 2 and prov["stage2_iterations"] == 2
     assert prov["update_time_s"]["dagger_minibatch_s"] > 0 and prov["update_time_s"]["ppo_bc_minibatch_s"] > 0
     assert (tmp_path / "run" / "stage1.pt").exists() and (tmp_path / "run" / "stage2.pt").exists()
-    def strict(token: str):
-        raise AssertionError(f"{token} in the log: not JSON")
-
-    logged = [json.loads(line, parse_constant=strict)
+    logged = [json.loads(line, parse_constant=_not_json)
               for line in (tmp_path / "run" / "stage1_log.jsonl").read_text().splitlines()]
     assert all(r["success"] is None or 0.0 <= r["success"] <= 1.0 for r in logged)
     assert [r["beta"] for r in logged] == [1.0, 0.0]  # DAgger: teacher first, then the student
@@ -338,7 +340,8 @@ def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
     assert "| scene | arrived | fell |" in (tmp_path / "eval" / "eval.md").read_text()
     for o in result["outcomes"].values():  # every episode ended one way or another
         assert math.isclose(o["arrived"] + o["fell"] + o["collided"] + o["timed_out"], 100.0)
-    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["name"] == "ours"
+    written = json.loads((tmp_path / "eval" / "eval.json").read_text(), parse_constant=_not_json)  # strict JSON
+    assert written["name"] == "ours" and written["NSR"] == result["NSR"]
     assert (tmp_path / "eval" / "trajectories.png").stat().st_size > 10_000
 
 
