@@ -222,7 +222,7 @@ class Run:
         elif args.odometry == "groundtruth" and policy is not None:
             from runtime.exteroception import GroundTruthExteroception
 
-            extero = GroundTruthExteroception(self.scene)
+            extero = GroundTruthExteroception(self.scene, clock=self.clock)
             extra += ["--depth"]
         elif args.odometry == "lidar":
             from runtime.exteroception import RemoteExteroception

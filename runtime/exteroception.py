@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import threading
-import time
 
 import numpy as np
 import zenoh
@@ -24,6 +23,7 @@ from drivers.zenoh_bus import LatestSubscriber
 from drivers.zenoh_link import Keys
 from perception.mapping import TerrainPerception
 from perception.odometry import LidarOdometry, OdometryConfig, base_T_lidar
+from runtime.clock import Clock, WallClock
 
 
 class LidarPerception:
@@ -110,10 +110,10 @@ class GroundTruthExteroception(_WithDepth):
     label = "ground truth (emulator scene)"
     provides_pose = False  # the loop's pose is the emulator's ground truth
 
-    def __init__(self, scene, depth: DepthSource | None = None):
+    def __init__(self, scene, depth: DepthSource | None = None, clock: Clock = WallClock()):
         from perception.height_scan import HeightScanGrid
 
-        self.scene, self.grid, self.depth_source = scene, HeightScanGrid(), depth
+        self.scene, self.grid, self.depth_source, self.clock = scene, HeightScanGrid(), depth, clock
 
     def start(self) -> None:
         self._start_depth()
@@ -124,7 +124,7 @@ class GroundTruthExteroception(_WithDepth):
     def height_scan(self, base_pos: np.ndarray, base_yaw: float) -> tuple[int, np.ndarray] | None:
         pos = np.asarray(base_pos, dtype=np.float64)[None]
         heights = self.grid.sample(self.scene.height_at, pos, np.array([base_yaw]))
-        return time.monotonic_ns(), self.grid.encode(pos[:, 2], heights)[0]
+        return self.clock.now_ns(), self.grid.encode(pos[:, 2], heights)[0]  # sampled now, on the loop's clock
 
     def health(self) -> dict:
         return {"ok": True, "source": self.label, "depth": self.depth_source.health().__dict__}

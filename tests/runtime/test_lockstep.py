@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from drivers.zenoh_link import free_port, loopback_endpoint
@@ -182,3 +183,13 @@ def test_a_dead_lockstep_emulator_stops_the_run_damped_with_the_reason(tmp_path,
     s = json.loads((out / "summary.json").read_text())
     assert "lockstep" in s["stop_reason"] or "control loop" in s["stop_reason"], (s["stop_reason"], stderr[-1500:])
     assert s["final_state"] == "DAMP" and s["lockstep"]["error"]
+
+
+def test_the_ground_truth_height_scan_is_stamped_on_the_loop_clock():
+    from runtime.exteroception import GroundTruthExteroception
+    from sim_hw.scenes import build_scene
+
+    clock = SimClock(start_ns=7_000_000_000)
+    extero = GroundTruthExteroception(build_scene("flat", seed=0), clock=clock)
+    stamp, scan = extero.height_scan(np.array([0.0, 0.0, 0.8]), 0.0)
+    assert stamp == 7_000_000_000 and scan.shape == (187,) and np.isfinite(scan).all()
