@@ -120,7 +120,10 @@ def decode_header(buf: bytes | memoryview) -> tuple[Header, memoryview]:
 
 
 def _floats(mv: memoryview, offset: int, count: int) -> np.ndarray:
-    return np.frombuffer(mv, dtype="<f4", count=count, offset=offset).astype(np.float64)
+    """float32 fields as float64. A signalling NaN on the wire (a flipped bit) raises the FPU's invalid
+    flag in the cast: it becomes a quiet NaN, which the message's own checks then judge, so no warning."""
+    with np.errstate(invalid="ignore"):
+        return np.frombuffer(mv, dtype="<f4", count=count, offset=offset).astype(np.float64)
 
 
 @dataclass

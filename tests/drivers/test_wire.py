@@ -120,6 +120,19 @@ def test_fuzz_truncated_and_bit_flipped_never_raise(data, pos, bit, truncate):
     assert dec.accepted + sum(dec.rejected.values()) == 1
 
 
+def test_a_signalling_nan_on_the_wire_is_judged_without_a_warning():
+    import struct
+    import warnings
+
+    buf = bytearray(wire.encode(_cmd(), 1))
+    struct.pack_into("<I", buf, len(buf) - 4, 0x7F800001)  # the last tau_ff: a signalling NaN
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(bytes(buf))
+    assert "tau_ff" in str(e.value)  # refused by the field's own check, as any NaN is
+
+
 def test_height_scan_keeps_unknown_cells_and_rejects_bad_ones():
     scan = np.full(187, np.nan, dtype=np.float32)
     _, out = wire.decode(wire.encode(wire.HeightScanMsg(np.zeros(3), 0.0, scan), 1))
