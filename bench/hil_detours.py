@@ -7,22 +7,19 @@ and closest approaches, so the two figures can be set side by side. The layouts 
 curriculum's (``training.terrain.level_params``) at an evaluation level, from evaluation's held-out
 seed range; the goal is the scene's, 5 m ahead; every run starts facing +x.
 
-    python bench/hil_detours.py [--layouts 8] [--level 1] [--policy FILE] [--out runs/bench_hil_detours]
+    python bench/hil_detours.py [--layouts 8] [--level 1] [--policy FILE] [--time-budget S] [--out runs/bench_hil_detours]
 """
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from drivers.zenoh_link import free_port, loopback_endpoint  # noqa: E402
-from training.evaluate import EVAL_LEVELS, EVAL_OBSTACLE_SEED  # noqa: E402
-from training.terrain import TerrainConfig, level_params  # noqa: E402
+from _hil import run_sim  # bench/ is the script's directory; _hil puts the repo on the path
+from training.evaluate import EVAL_LEVELS, EVAL_OBSTACLE_SEED
+from training.terrain import TerrainConfig, level_params
 
 
 def layout(level: int, k: int) -> dict:
@@ -36,22 +33,17 @@ def main() -> None:
     p.add_argument("--layouts", type=int, default=8)
     p.add_argument("--level", type=int, default=1)
     p.add_argument("--policy", default=None, help="exported student (default: the shipped one)")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds for the goal (default: the policy contract's, 14 s for 5 m)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_hil_detours"))
     a = p.parse_args()
     rows = []
     for k in range(a.layouts):
         params, out = layout(a.level, k), a.out / f"layout_{k}"
-        args = [sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--scene", "detour", "--seed", str(k),
-                "--scene-params", json.dumps(params), "--goal", "5,0,0", "--duration", "40", "--out", str(out),
-                "--no-status", "--teleop-endpoint", loopback_endpoint(free_port())]
-        if a.policy:
-            args += ["--policy", a.policy]
-        proc = subprocess.run(args, capture_output=True, text=True, timeout=900)
-        if not (out / "summary.json").exists():
-            raise RuntimeError(f"layout {k}: no summary: {proc.stderr[-1500:]}")
-        s = json.loads((out / "summary.json").read_text())
+        s = run_sim(["--rig", "lockstep", "--scene", "detour", "--seed", str(k), "--scene-params", json.dumps(params),
+                     "--goal", "5,0,0", "--duration", "40"], out, a.policy, a.time_budget)
         row = {"layout": k, "params": params, "arrived": bool(s["goal_reached"]), "fell": bool(s["fell"]),
-               "time_to_goal_s": s["time_to_goal_s"], "min_obstacle_distance_m": s["min_obstacle_distance_m"],
+               "time_to_goal_s": s["time_to_goal_s"], "time_budget_s": s["time_budget_s"], "min_obstacle_distance_m": s["min_obstacle_distance_m"],
                "stop_reason": s["stop_reason"]}
         rows.append(row)
         print(f"layout {k}: wall {params['wall_length']} m at {params['wall_distance']} m, offset {params['offset']}, "
@@ -61,7 +53,7 @@ def main() -> None:
     n = len(rows)
     arrived, fell = sum(r["arrived"] for r in rows), sum(r["fell"] for r in rows)
     t = [r["time_to_goal_s"] for r in rows if r["arrived"]]
-    summary = {"level": a.level, "layouts": n, "arrived_pct": round(100 * arrived / n, 1), "fell_pct": round(100 * fell / n, 1),
+    summary = {"level": a.level, "layouts": n, "time_budget_s": a.time_budget, "arrived_pct": round(100 * arrived / n, 1), "fell_pct": round(100 * fell / n, 1),
                "time_to_goal_s_mean": round(float(np.mean(t)), 2) if t else None,
                "closest_median_m": round(float(np.median([r["min_obstacle_distance_m"] for r in rows])), 3)}
     print(f"\nlockstep HIL, {n} held-out level-{a.level} detours: arrived {arrived}/{n} ({summary['arrived_pct']} %), "

@@ -11,27 +11,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from drivers.zenoh_link import free_port, loopback_endpoint  # noqa: E402
+from _hil import run_sim  # bench/ is the script's directory; _hil puts the repo on the path
 
 RIGS = ("desktop", "lockstep")
 
 
 def one_run(rig: str, scene: str, goal: str, out: Path, policy: str | None) -> dict:
-    args = [sys.executable, "-m", "runtime.cli", "--sim", "--rig", rig, "--scene", scene, "--goal", goal,
-            "--duration", "40", "--out", str(out), "--no-status", "--teleop-endpoint", loopback_endpoint(free_port())]
-    if policy:
-        args += ["--policy", policy]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=900)
-    if not (out / "summary.json").exists():
-        raise RuntimeError(f"{rig} run wrote no summary: {proc.stderr[-1500:]}")
-    s = json.loads((out / "summary.json").read_text())
+    s = run_sim(["--rig", rig, "--scene", scene, "--goal", goal, "--duration", "40"], out, policy)
     emu = s.get("emulator") or {}
     ls = s.get("lockstep") or {}
     return {"rig": rig, "arrived": bool(s["goal_reached"]), "fell": bool(s["fell"]), "time_to_goal_s": s["time_to_goal_s"],

@@ -25,7 +25,7 @@ from drivers.robot import ROBOT
 from runtime.clock import Clock, ClockStopped, SimClock, WallClock
 from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, config_dict, load_config,
                             with_desktop_rig)
-from runtime.control import ControlLoop, Goal, freeze_startup_heap
+from runtime.control import ControlLoop, Goal, default_goal_budget, freeze_startup_heap
 from runtime.state_machine import NO_POLICY, Mode
 from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 
@@ -122,6 +122,7 @@ class Run:
         self.extero = None
         self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
         self.emulator_final: dict | None = None
+        self.goal_budget_s: float | None = None  # the --goal's time budget, once it is set
 
     def event(self, kind: str, data: dict) -> None:
         self.events.append({"t": round(self.clock.now() - self.t0, 3), "kind": kind, **data})
@@ -305,6 +306,7 @@ class Run:
                     return False, NO_POLICY
                 budget = req.time_budget_s or self.default_budget(loop, req.x, req.y)
                 loop.set_goal(Goal(req.x, req.y, req.yaw, budget, self.clock.now()))
+                self.event("goal", {"source": f"teleop {req.client}", "time_budget_s": round(budget, 3)})
                 loop.request("walk", f"teleop goal from {req.client}")
                 return True, "goal set"
             if req.op == "cancel":
@@ -334,11 +336,9 @@ class Run:
         return server
 
     def default_budget(self, loop: ControlLoop, x: float, y: float) -> float:
-        """The configured default, else the contract's training rule for the goal's current distance."""
-        if self.cfg.default_time_budget_s is not None:
-            return self.cfg.default_time_budget_s
+        """``default_goal_budget`` for the goal's current distance."""
         pose = loop.state.pose
-        return float(loop.policy.contract.default_time_budget(np.hypot(x - pose[0], y - pose[1])))
+        return default_goal_budget(self.cfg, loop.policy.contract, float(np.hypot(x - pose[0], y - pose[1])))
 
     def start_lockstep(self, bus, imu, extero) -> None:
         """The lockstep driver, waiting for the inputs the control loop reads (``runtime.lockstep``)."""
@@ -402,8 +402,9 @@ class Run:
                     harness_released = True
                     self.event("harness", {"released": True})
                 if goal and not walk_requested and harness_released and now - stand_since > 1.5:
-                    budget = args.time_budget or self.default_budget(loop, goal[0], goal[1])
+                    budget = self.goal_budget_s = args.time_budget or self.default_budget(loop, goal[0], goal[1])
                     loop.set_goal(Goal(*goal, budget_s=budget, t_set=now))
+                    self.event("goal", {"source": "command line", "time_budget_s": round(budget, 3)})
                     loop.request("walk", "goal from command line")
                     walk_requested = True
             else:
@@ -515,6 +516,7 @@ class Run:
         path_len = float(np.linalg.norm(np.diff(traj[:, 1:3], axis=0), axis=1).sum()) if len(traj) > 1 else 0.0
         summary = {**loop.stats.summary(), "final_state": st.mode, "fell": st.fell, "goal_reached": st.goal_reached,
                    "time_to_goal_s": st.time_to_goal_s, "path_length_m": round(path_len, 3),
+                   "time_budget_s": None if self.goal_budget_s is None else round(self.goal_budget_s, 3),
                    "min_obstacle_distance_m": None, "stop_reason": self.stop_reason, "faults": st.faults,
                    "policy": str(self.args.policy or (DEFAULT_POLICY if DEFAULT_POLICY.exists() else None)),
                    "scene": self.args.scene if self.args.sim else None,

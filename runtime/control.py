@@ -24,7 +24,7 @@ import numpy as np
 
 from drivers.joint_bus import JointBus, JointCommand
 from drivers.robot import ROBOT, RobotDescription
-from policy.contract import pose_command
+from policy.contract import PolicyContract, pose_command
 from runtime.clock import Clock, WallClock
 from runtime.config import RuntimeConfig
 from runtime.policy_runner import PolicyRunner
@@ -46,6 +46,14 @@ def freeze_startup_heap() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+def default_goal_budget(cfg: RuntimeConfig, contract: PolicyContract, distance_m: float) -> float:
+    """The time budget of a goal given without one: the configured fixed budget, else the contract's
+    training rule for the goal's distance plus ``extra_time_budget_s`` (why: ``RuntimeConfig``)."""
+    if cfg.default_time_budget_s is not None:
+        return cfg.default_time_budget_s
+    return float(contract.default_time_budget(distance_m)) + cfg.extra_time_budget_s
 
 
 class ImuSource(Protocol):

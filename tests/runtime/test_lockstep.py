@@ -79,6 +79,10 @@ def test_shipped_student_walks_to_the_flat_goal_in_lockstep_and_repeats_exactly(
         assert s["goal_reached"] and not s["fell"] and s["stop_reason"] == "goal reached", s["faults"]
         assert s["lockstep"]["late_arrivals"] == {} and s["overruns"] == 0
         assert 4.5 <= s["path_length_m"] <= 6.0
+        # no budget given: training's rule for the goal's distance at the start, plus the runtime's extra
+        extra = s["config"]["extra_time_budget_s"]
+        assert s["time_budget_s"] == pytest.approx(5.0 / 0.5 + 4.0 + extra, abs=0.3)
+        assert s["time_to_goal_s"] < s["time_budget_s"]
     assert runs[0]["time_to_goal_s"] == pytest.approx(runs[1]["time_to_goal_s"], abs=1e-9)
     assert runs[0]["path_length_m"] == runs[1]["path_length_m"]
 

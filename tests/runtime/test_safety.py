@@ -8,8 +8,8 @@ import pytest
 
 from drivers.joint_bus import BusHealth, JointCommand, JointState
 from drivers.robot import ROBOT
-from runtime.config import (DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, SafetyConfig, WatchdogConfig, load_config,
-                            with_desktop_rig)
+from runtime.config import (DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeConfig, SafetyConfig, WatchdogConfig, config_from_dict,
+                            load_config, with_desktop_rig)
 from runtime.control import ControlLoop
 from runtime.safety import SafetyLayer, check_watchdogs
 from runtime.state_machine import Mode, StateMachine
@@ -82,7 +82,8 @@ def test_config_validation_names_the_key(tmp_path):
     with pytest.raises(ValueError, match="JSON object"):
         load_config(p)
     for bad, key in (('{"halt_s": -1}', "halt_s"), ('{"halt_turn_rad_s": 5}', "halt_turn_rad_s"),
-                     ('{"halt_speed_m_s": 0}', "halt_speed_m_s"), ('{"budget_grace_s": 1e9}', "budget_grace_s")):
+                     ('{"halt_speed_m_s": 0}', "halt_speed_m_s"), ('{"budget_grace_s": 1e9}', "budget_grace_s"),
+                     ('{"extra_time_budget_s": -1}', "extra_time_budget_s")):
         p.write_text(bad)
         with pytest.raises(ValueError, match=key):
             load_config(p)
@@ -157,3 +158,15 @@ def test_a_halt_is_asked_for_once_per_goal_and_a_second_one_changes_nothing():
     assert not loop.halt("cancel b") and loop.halting  # the first halt's reason stands
     loop.set_goal(None)
     assert not loop.halting
+
+
+def test_a_goal_without_a_budget_gets_the_training_rule_plus_the_configured_extra():
+    from policy.contract import PolicyContract
+    from runtime.control import default_goal_budget
+
+    contract = PolicyContract()
+    extra = RuntimeConfig().extra_time_budget_s
+    assert extra > 0  # the runtime gives more time than training's rule (why: RuntimeConfig)
+    assert default_goal_budget(RuntimeConfig(), contract, 5.0) == pytest.approx(5.0 / 0.5 + 4.0 + extra)
+    assert default_goal_budget(config_from_dict({"extra_time_budget_s": 0.0}), contract, 5.0) == pytest.approx(14.0)
+    assert default_goal_budget(config_from_dict({"default_time_budget_s": 30.0}), contract, 5.0) == 30.0
