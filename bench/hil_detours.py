@@ -7,7 +7,8 @@ and closest approaches, so the two figures can be set side by side. The layouts 
 curriculum's (``training.terrain.level_params``) at an evaluation level, from evaluation's held-out
 seed range; the goal is the scene's, 5 m ahead; every run starts facing +x.
 
-    python bench/hil_detours.py [--layouts 8] [--level 1] [--policy FILE] [--time-budget S] [--out runs/bench_hil_detours]
+    python bench/hil_detours.py [--layouts 8] [--level 1] [--policy FILE] [--time-budget S]
+                                [--out runs/bench_hil_detours]
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ def main() -> None:
     p.add_argument("--level", type=int, default=1)
     p.add_argument("--policy", default=None, help="exported student (default: the shipped one)")
     p.add_argument("--time-budget", type=float, default=None,
-                   help="seconds for the goal (default: the policy contract's, 14 s for 5 m)")
+                   help="seconds for the goal (default: the runtime's, 30 s for 5 m)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_hil_detours"))
     a = p.parse_args()
     rows = []
@@ -43,8 +44,8 @@ def main() -> None:
         s = run_sim(["--rig", "lockstep", "--scene", "detour", "--seed", str(k), "--scene-params", json.dumps(params),
                      "--goal", "5,0,0", "--duration", "40"], out, a.policy, a.time_budget)
         row = {"layout": k, "params": params, "arrived": bool(s["goal_reached"]), "fell": bool(s["fell"]),
-               "time_to_goal_s": s["time_to_goal_s"], "time_budget_s": s["time_budget_s"], "min_obstacle_distance_m": s["min_obstacle_distance_m"],
-               "stop_reason": s["stop_reason"]}
+               "time_to_goal_s": s["time_to_goal_s"], "time_budget_s": s["time_budget_s"],
+               "min_obstacle_distance_m": s["min_obstacle_distance_m"], "stop_reason": s["stop_reason"]}
         rows.append(row)
         print(f"layout {k}: wall {params['wall_length']} m at {params['wall_distance']} m, offset {params['offset']}, "
               f"yaw {params['yaw_deg']} deg, {params['n_posts']} posts -> "
@@ -53,7 +54,8 @@ def main() -> None:
     n = len(rows)
     arrived, fell = sum(r["arrived"] for r in rows), sum(r["fell"] for r in rows)
     t = [r["time_to_goal_s"] for r in rows if r["arrived"]]
-    summary = {"level": a.level, "layouts": n, "time_budget_s": a.time_budget, "arrived_pct": round(100 * arrived / n, 1), "fell_pct": round(100 * fell / n, 1),
+    summary = {"level": a.level, "layouts": n, "time_budget_s": a.time_budget,
+               "arrived_pct": round(100 * arrived / n, 1), "fell_pct": round(100 * fell / n, 1),
                "time_to_goal_s_mean": round(float(np.mean(t)), 2) if t else None,
                "closest_median_m": round(float(np.median([r["min_obstacle_distance_m"] for r in rows])), 3)}
     print(f"\nlockstep HIL, {n} held-out level-{a.level} detours: arrived {arrived}/{n} ({summary['arrived_pct']} %), "
