@@ -55,6 +55,7 @@ class JointState:
     stamp_ns: int  # time.monotonic_ns() when the measurement was taken (sender's clock, same host)
     received_ns: int = 0  # time.monotonic_ns() when this process received it
     fault: np.ndarray | None = None  # per-joint error code (0 = ok), where the bus reports one
+    source: str = ""  # the backend whose measurement ``stamp_ns`` is (a composite view's oldest part)
 
 
 @dataclass
@@ -119,7 +120,9 @@ class CompositeJointBus:
         for b, st in parts[1:]:
             i = list(b.joint_indices)
             q[i], qd[i], tau[i] = st.q[i], st.qd[i], st.tau[i]
-        return JointState(q, qd, tau, min(st.stamp_ns for _, st in parts), max(st.received_ns for _, st in parts))
+        oldest_bus, oldest = min(parts, key=lambda p: p[1].stamp_ns)
+        return JointState(q, qd, tau, oldest.stamp_ns, max(st.received_ns for _, st in parts),
+                          source=oldest.source or type(oldest_bus).__name__)
 
     def health(self, stats: bool = True) -> BusHealth:
         counters: dict[str, int] = {}

@@ -290,7 +290,9 @@ class ControlLoop:
             required |= {"odometry"}
         verdict = check_watchdogs(self.cfg.watchdogs, ages, required)
         if verdict.action == "damp" and sm.mode not in (Mode.DAMP, Mode.PASSIVE):
-            self._fault("stale input: " + ", ".join(f"{k} {v:.0f} ms" for k, v in verdict.stale.items()), wake, q)
+            parts = [f"{k} {v:.0f} ms" + (f" ({js.source})" if k == "joint_state" and js is not None and js.source else "")
+                     for k, v in verdict.stale.items()]
+            self._fault("stale input: " + ", ".join(parts), wake, q)
         elif verdict.action == "stop_walking" and sm.mode == Mode.WALK:
             sm.request("stand", wake, q, "stale input: " + ", ".join(verdict.stale))
         if sm.mode not in (Mode.DAMP, Mode.PASSIVE):

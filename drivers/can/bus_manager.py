@@ -495,7 +495,9 @@ class CanJointBus:
                     q[i], qd[i], tau[i], fault[i] = lk.q, lk.qd, lk.tau, lk.error
                 stamps.append(ch.state_ns[0])
                 received.append(ch.state_ns[1])
-        return JointState(q=q, qd=qd, tau=tau, stamp_ns=min(stamps), received_ns=max(received), fault=fault)
+        oldest = int(np.argmin(stamps))
+        return JointState(q=q, qd=qd, tau=tau, stamp_ns=stamps[oldest], received_ns=max(received), fault=fault,
+                          source=f"CAN {self._channels[oldest].cfg.name}")
 
     def health(self, stats: bool = True) -> BusHealth:
         """``stats=False`` leaves out the latency percentiles (~1 ms to compute), for per-tick checks."""

@@ -47,3 +47,7 @@ def test_silent_bus_is_detected_within_the_max_age(hil, wait_for):
     wait_for(lambda: hil.loop.state.mode == Mode.DAMP.value, 2, "DAMP after the bus went silent")
     max_age = hil.cfg.watchdogs.joint_state.max_age_ms / 1e3
     assert time.monotonic() - t0 < max_age + 3 / hil.cfg.can_rate_hz + 0.1
+    st = hil.bus.latest()
+    assert st.source.startswith("CAN "), st.source  # the composite view's oldest part: the silent bus
+    stale = [f for f in hil.loop.state.faults if f.startswith("stale input")]
+    assert all("joint_state" in f and "(CAN " in f for f in stale), stale  # the fault names it too
