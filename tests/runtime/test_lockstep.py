@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.zenoh_link import free_port, loopback_endpoint
+from drivers import wire
+from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
 from runtime import teleop_cli
 from runtime.clock import ClockStopped, SimClock
 
@@ -125,7 +126,7 @@ def test_a_spent_time_budget_halts_the_walk_and_stands_without_falling(tmp_path)
     assert modes == {"STAND"}, modes  # from the halt's end to the run's
 
 
-def test_teleop_cancel_halts_a_walk_in_progress(tmp_path, capsys):
+def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
     """A goal and then a cancel from the teleop client: the cancel lands while the walk is on; a second one
     while it halts leaves the halt alone."""
     endpoint = loopback_endpoint(free_port())
@@ -144,11 +145,16 @@ def test_teleop_cancel_halts_a_walk_in_progress(tmp_path, capsys):
             time.sleep(0.3)
         goal = subprocess.run([*teleop, "goal", "8", "0", "0"], capture_output=True, text=True, timeout=90)
         assert goal.returncode == 0, goal.stdout + goal.stderr
-        cancel = subprocess.run([*teleop, "cancel"], capture_output=True, text=True, timeout=90)
-        assert cancel.returncode == 0 and "halting" in cancel.stdout, cancel.stdout + cancel.stderr
-        # a second cancel, in this process (no interpreter start): the halt goes on, and the reply says so
-        assert teleop_cli.main(["--endpoint", endpoint, "--timeout", "60", "--client", "again", "cancel"]) == 0
-        assert "accepted: already halting" in capsys.readouterr().out
+        # two cancels back to back from one session (a halt can end within 0.5 s: no session start between)
+        session = open_session(connect=[endpoint])
+        try:
+            first, again = (teleop_cli.query(session, Keys("guidewalk").teleop, wire.encode(wire.JsonMsg(
+                wire.MsgType.TELEOP_REQ, {"op": "cancel", "client": client, "seq": 1}), 1), 60.0)
+                for client in ("first", "again"))
+        finally:
+            session.close()
+        assert first["accepted"] and "halting" in first["reason"], first
+        assert again["accepted"] and again["reason"].startswith("already halting"), again  # the halt goes on
         run.wait(timeout=180)
     finally:
         if run.poll() is None:
