@@ -178,7 +178,8 @@ class DWA:
 
         # Robot frame: x forward, y left.
         ox, oy, gx, gy = self._to_robot_frame(pose, obstacles, goal)
-        gy = torch.where(torch.atan2(gy, gx) < -cfg.behind_bearing, -gy, gy)  # right behind: turn left
+        if cfg.behind_bearing < math.pi:  # π: off, and no atan2 over the batch
+            gy = torch.where(torch.atan2(gy, gx) < -cfg.behind_bearing, -gy, gy)  # right behind: turn left
         r = torch.where(obstacle_mask, obstacles[..., 2], 0.0)
         near = torch.hypot(ox, oy) - r < cfg.robot_radius + cfg.near_range
         valid = obstacle_mask & (self._in_fov(ox, oy, r) | near)
