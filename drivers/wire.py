@@ -330,6 +330,32 @@ def json_safe(value: Any) -> Any:
     return str(value)
 
 
+# JSON payload bounds, checked before (size) and right after (depth, members) parsing: an operator's
+# request is a flat object of a few fields, so anything larger or nested is refused, never walked far.
+MAX_JSON_BYTES = {MsgType.TELEOP_REQ: 4096}  # per kind; other JSON kinds: MAX_JSON_BYTES_DEFAULT
+MAX_JSON_BYTES_DEFAULT = 256 * 1024
+MAX_JSON_DEPTH = {MsgType.TELEOP_REQ: 2}
+MAX_JSON_DEPTH_DEFAULT = 16
+MAX_JSON_MEMBERS = {MsgType.TELEOP_REQ: 32}  # keys and list items, all levels together
+MAX_JSON_MEMBERS_DEFAULT = 100_000
+
+
+def _json_shape(value: Any) -> tuple[int, int]:
+    """(depth, members) of a parsed JSON value, walked without recursion; containers count a level each."""
+    deepest = members = 0
+    stack = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        items = v.values() if isinstance(v, dict) else v if isinstance(v, list) else None
+        if items is None:
+            continue
+        deepest = max(deepest, depth)
+        for item in items:
+            members += 1
+            stack.append((item, depth + 1))
+    return deepest, members
+
+
 @dataclass
 class JsonMsg:
     """A JSON object payload for the low-rate request/reply and status kinds."""
@@ -342,12 +368,24 @@ class JsonMsg:
 
     @classmethod
     def parse_as(cls, msg_type: MsgType, mv: memoryview) -> "JsonMsg":
+        cap = MAX_JSON_BYTES.get(msg_type, MAX_JSON_BYTES_DEFAULT)
+        if len(mv) > cap:
+            raise WireError("too_large", f"{msg_type.name} payload of {len(mv)} bytes (max {cap})")
         try:
             body = json.loads(bytes(mv).decode("utf-8"), parse_constant=_reject_constant)
+        except RecursionError:  # nesting deeper than the interpreter's stack: refused, never a dead thread
+            raise WireError("too_deep", f"{msg_type.name} JSON nested beyond the interpreter's limit") from None
         except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as e:
             raise WireError("bad_json", str(e)[:80]) from None
         if not isinstance(body, dict):
             raise WireError("bad_json", "payload is not a JSON object")
+        depth, members = _json_shape(body)
+        max_depth = MAX_JSON_DEPTH.get(msg_type, MAX_JSON_DEPTH_DEFAULT)
+        max_members = MAX_JSON_MEMBERS.get(msg_type, MAX_JSON_MEMBERS_DEFAULT)
+        if depth > max_depth:
+            raise WireError("too_deep", f"{msg_type.name} JSON nested {depth} levels (max {max_depth})")
+        if members > max_members:
+            raise WireError("too_many_members", f"{msg_type.name} JSON with {members} members (max {max_members})")
         return cls(msg_type, body)
 
 

@@ -1,22 +1,63 @@
 """Zenoh sessions and key expressions shared by the emulator, the runtime and teleop.
 
-Deterministic by construction: multicast scouting is always off and peers meet on explicit TCP
+Deterministic by construction: multicast scouting is always off and peers meet on explicit
 endpoints. One process listens (the emulator, or the runtime for teleop), the others connect.
-Defaults are loopback (``tcp/127.0.0.1:PORT``); a robot config may name another interface.
+Defaults are loopback (``tcp/127.0.0.1:PORT``). Off loopback only zenoh's TLS transport with mutual
+authentication is allowed (``tls/HOST:PORT`` with ``TlsFiles``): a plaintext endpoint that is not
+loopback is refused before anything opens.
 """
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
 import re
 import socket
+import stat
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
 DEFAULT_SIM_PORT = 7450  # emulator's endpoint
 DEFAULT_TELEOP_PORT = 7451  # runtime's teleop endpoint
-_ENDPOINT = re.compile(r"^tcp/(?P<host>[0-9.]+|\[[0-9a-fA-F:]+\]|localhost):(?P<port>\d{1,5})$")
+_ENDPOINT = re.compile(r"^(?P<proto>tcp|tls)/(?P<host>[0-9.]+|\[[0-9a-fA-F:]+\]|[A-Za-z0-9.-]{1,253}):(?P<port>\d{1,5})$")
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """One zenoh peer's mutual-TLS identity: the CA that signs every peer, its own key and certificate
+    (``guidewalk-credentials`` makes them). The key must be readable by its owner only."""
+
+    ca: Path
+    key: Path
+    cert: Path
+
+    def validate(self) -> "TlsFiles":
+        for name in ("ca", "key", "cert"):
+            path = Path(getattr(self, name))
+            if not path.is_file():
+                raise ValueError(f"TLS {name} file {path} does not exist")
+        mode = os.stat(self.key).st_mode
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise ValueError(f"TLS key {self.key} is readable by others (mode {stat.filemode(mode)}): chmod 600 it")
+        return self
+
+    def zenoh_json(self) -> dict:
+        key, cert = str(self.key), str(self.cert)
+        return {"root_ca_certificate": str(self.ca), "enable_mtls": True, "verify_name_on_connect": True,
+                "listen_private_key": key, "listen_certificate": cert,
+                "connect_private_key": key, "connect_certificate": cert}
+
+
+def is_loopback_host(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def loopback_endpoint(port: int) -> str:
@@ -30,20 +71,38 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def validate_endpoint(endpoint: str) -> str:
-    m = _ENDPOINT.match(endpoint)
+def validate_endpoint(endpoint: str, tls: TlsFiles | None = None) -> str:
+    """``endpoint`` if it is one this project may use: ``tcp/`` on loopback only, ``tls/`` anywhere but
+    only with TLS files given. Raises ValueError saying which rule it breaks."""
+    m = _ENDPOINT.match(endpoint) if isinstance(endpoint, str) else None
     if not m or not (0 < int(m["port"]) < 65536):
-        raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7450")
+        raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7450 or tls/HOST:7450")
+    if m["proto"] == "tcp" and not is_loopback_host(m["host"]):
+        raise ValueError(f"zenoh endpoint {endpoint!r}: plaintext tcp is for loopback only; off loopback use "
+                         "tls/HOST:PORT with mutual TLS (a CA, a key and a certificate: guidewalk-credentials)")
+    if m["proto"] == "tls" and tls is None:
+        raise ValueError(f"zenoh endpoint {endpoint!r} is TLS: give the CA, key and certificate for it")
     return endpoint
 
 
-def make_config(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
-    """A peer config with multicast scouting disabled and explicit endpoints only."""
+def make_config(listen: list[str] | None = None, connect: list[str] | None = None, tls: TlsFiles | None = None,
+                acl: dict | None = None, max_message_size: int | None = None) -> zenoh.Config:
+    """A peer config with multicast scouting disabled and explicit endpoints only; with ``tls`` its
+    mutual-TLS identity, with ``acl`` zenoh's access control, with ``max_message_size`` a cap on any
+    message this session accepts (zenoh drops a larger one before it costs this process anything)."""
+    if tls is not None:
+        tls.validate()
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("listen/endpoints", json.dumps([validate_endpoint(e) for e in (listen or [])]))
-    cfg.insert_json5("connect/endpoints", json.dumps([validate_endpoint(e) for e in (connect or [])]))
+    cfg.insert_json5("listen/endpoints", json.dumps([validate_endpoint(e, tls) for e in (listen or [])]))
+    cfg.insert_json5("connect/endpoints", json.dumps([validate_endpoint(e, tls) for e in (connect or [])]))
+    if tls is not None:
+        cfg.insert_json5("transport/link/tls", json.dumps(tls.zenoh_json()))
+    if acl is not None:
+        cfg.insert_json5("access_control", json.dumps(acl))
+    if max_message_size is not None:
+        cfg.insert_json5("transport/link/rx/max_message_size", str(int(max_message_size)))
     if connect:
         # keep retrying a peer that is not up yet (the emulator may still be starting)
         cfg.insert_json5("connect/timeout_ms", "-1")
@@ -51,8 +110,9 @@ def make_config(listen: list[str] | None = None, connect: list[str] | None = Non
     return cfg
 
 
-def open_session(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
-    return zenoh.open(make_config(listen, connect))
+def open_session(listen: list[str] | None = None, connect: list[str] | None = None, tls: TlsFiles | None = None,
+                 acl: dict | None = None, max_message_size: int | None = None) -> zenoh.Session:
+    return zenoh.open(make_config(listen, connect, tls, acl, max_message_size))
 
 
 @dataclass(frozen=True)
@@ -96,10 +156,6 @@ class Keys:
     @property
     def perception_status(self) -> str:
         return f"{self.prefix}/perception/status"
-
-    @property
-    def teleop(self) -> str:
-        return f"{self.prefix}/teleop/request"
 
     @property
     def status(self) -> str:

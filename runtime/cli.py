@@ -33,6 +33,8 @@ log = logging.getLogger("guidewalk")
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policy" / "weights" / "student.pt"
 _SUPERVISOR_PERIOD_S = 0.1
+# stop reasons that are faults: the run exits 1 (0 for goal reached, --duration, SIGINT/SIGTERM)
+FAULT_STOPS = ("fall", "damped", "the emulator", "emulator:", "control loop", "lockstep")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -73,7 +75,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="with --odometry lidar: the LiDAR chain in its own process (guidewalk-perception, over zenoh), "
                         "or inside the runtime process, where its GIL-bound work raises tick jitter")
     p.add_argument("--teleop-endpoint", default=None,
-                   help="zenoh endpoint the teleop server listens on (default tcp/127.0.0.1:7451)")
+                   help="zenoh endpoint the teleop server listens on (default the config's teleop.endpoint, "
+                        "tcp/127.0.0.1:7451; off loopback only tls/HOST:PORT with the config's teleop TLS files)")
     p.add_argument("--no-status", action="store_true", help="no live status line")
     p.add_argument("--print-service", action="store_true", help="print a systemd unit for this runtime and exit")
     return p.parse_args(argv)
@@ -123,6 +126,8 @@ class Run:
         self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
         self.emulator_final: dict | None = None
         self.goal_budget_s: float | None = None  # the --goal's time budget, once it is set
+        self.operator_damped = False  # an operator's e-stop or damp: the sim run then holds the latch as the robot does
+        self.teleop = None
 
     def event(self, kind: str, data: dict) -> None:
         self.events.append({"t": round(self.clock.now() - self.t0, 3), "kind": kind, **data})
@@ -139,12 +144,12 @@ class Run:
         goal = parse_goal(args.goal)
         policy = load_student(args.policy, args.stand_only)
         runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
-        from drivers.zenoh_link import DEFAULT_TELEOP_PORT, loopback_endpoint, open_session
-
-        # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
-        self.teleop_endpoint = args.teleop_endpoint or loopback_endpoint(DEFAULT_TELEOP_PORT)
-        self.teleop_session = open_session(listen=[self.teleop_endpoint])
-        bus, imu, extero, pose_src, parts, keys = self.open_sim(policy) if args.sim else self.open_robot()
+        if args.sim:  # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
+            self.teleop_session = self.open_teleop_session()
+            bus, imu, extero, pose_src, parts, keys = self.open_sim(policy)
+        else:  # the robot's drivers are refused (an undrivable joint, say) before any port is opened
+            bus, imu, extero, pose_src, parts, keys = self.open_robot()
+            self.teleop_session = self.open_teleop_session()
         freeze_startup_heap()
         try:
             for part in parts:
@@ -157,7 +162,7 @@ class Run:
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
         loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
-                           recorder=self.recorder, on_event=self.event, clock=self.clock)
+                           recorder=self.recorder, on_event=self.event, clock=self.clock, latch=self.latch_file())
         self.extero = extero
         self.loop = loop
         teleop = self.start_teleop(loop, keys)
@@ -180,6 +185,7 @@ class Run:
             # box the run folder took long enough for that to read as 12 cm of height-scan error)
             self.extero_final = self.final_extero_report()
             self.emulator_final = self.emulator_report()
+            teleop.stop()  # no request is taken once the shutdown has begun
             loop.request("damp", "shutdown")
             await self.hold(0.1)
             loop.stop()
@@ -188,9 +194,34 @@ class Run:
             self.recorder.close()
             self.write_run_folder(loop)
             self.notifier.close()
-            teleop.stop()
             self.teleop_session.close()
             self.close_io(parts)
+
+    def open_teleop_session(self):
+        """The teleop server's own zenoh session: its endpoint, mutual TLS and access control when the
+        config names TLS files, and a cap on message size (zenoh drops a larger one in its own threads)."""
+        from drivers.zenoh_link import open_session
+        from runtime.config import teleop_tls
+        from runtime.roles import acl_config
+
+        t = self.cfg.teleop
+        tls = teleop_tls(t)
+        acl = acl_config(self.args.prefix, t.common_names) if tls is not None else None
+        try:
+            return open_session(listen=[t.endpoint], tls=tls, acl=acl, max_message_size=t.max_message_bytes)
+        except Exception as e:  # zenoh raises its own error type for a port in use
+            raise SystemExit(f"guidewalk-run: cannot listen for teleop on {t.endpoint}: {e}") from None
+
+    def latch_file(self):
+        """Where a fault's latched DAMP survives a restart (``RuntimeConfig.latch_file``)."""
+        import os
+
+        from runtime.latch import LatchFile
+
+        if self.cfg.latch_file:
+            return LatchFile(self.cfg.latch_file)
+        state_dir = os.environ.get("STATE_DIRECTORY")
+        return LatchFile(Path(state_dir.split(":")[0]) / "latch.json" if state_dir else self.args.out / "latch.json")
 
     async def hold(self, seconds: float, wall_limit_s: float = 2.0) -> None:
         """Let ``seconds`` of the run's clock pass (the shutdown damp's ticks): on simulated time a wall-clock
@@ -294,13 +325,26 @@ class Run:
         return CompositeJointBus([ethercat, can_bus])
 
     def start_teleop(self, loop: ControlLoop, keys):
+        from runtime.config import teleop_tls
         from runtime.teleop import TeleopBounds, TeleopServer
+        from runtime.teleop_auth import RequestVerifier
 
         def handle(req) -> tuple[bool, str]:
             self.event("teleop", {"op": req.op, "client": req.client, "seq": req.seq})
             if req.op == "estop":
+                self.operator_damped = True
                 loop.estop()
-                return True, "e-stop"
+                return True, "e-stop: damping"
+            if req.op == "reset":
+                refusal = loop.reset_refusal()
+                if refusal is not None:
+                    return False, refusal
+                loop.request("reset", f"reset from {req.client}")
+                return True, "reset: PASSIVE at the next tick; 'stand' stands up"
+            if req.op in ("goal", "walk", "stand") and loop.latched is not None:
+                from runtime.state_machine import LATCHED
+
+                return False, LATCHED.format(loop.latched)
             if req.op == "goal":
                 if loop.policy is None:
                     return False, NO_POLICY
@@ -320,6 +364,8 @@ class Run:
                 return True, "goal cancelled"
             if req.op == "walk" and loop.policy is None:
                 return False, NO_POLICY
+            if req.op == "damp":
+                self.operator_damped = True
             loop.request(req.op, f"teleop {req.client}")
             return True, f"{req.op} queued for the next tick"
 
@@ -328,11 +374,16 @@ class Run:
             late = loop.stats.lateness_ms(last=250)
             return {"state": st.mode, "reason": st.reason, "pose": list(st.pose), "goal_distance_m": st.goal_distance,
                     "tick_p99_ms": float(np.percentile(late, 99)) if len(late) else None, "ticks": st.ticks,
-                    "overruns": loop.stats.overruns, "faults": st.faults[-5:], "fell": st.fell}
+                    "overruns": loop.stats.overruns, "faults": st.faults[-5:], "fell": st.fell,
+                    "latched": loop.latched}
 
-        server = TeleopServer(self.teleop_session, keys, TeleopBounds(), handle, status, lambda: loop.state.pose)
+        tls = teleop_tls(self.cfg.teleop)
+        verifier = RequestVerifier(tls.ca) if tls is not None else None
+        server = TeleopServer(self.teleop_session, keys, TeleopBounds(), handle, status, lambda: loop.state.pose,
+                              verifier=verifier, on_event=self.event)
         server.start()
-        self.event("teleop_server", {"endpoint": self.teleop_endpoint})
+        self.teleop = server
+        self.event("teleop_server", {"endpoint": self.cfg.teleop.endpoint, "signed_requests": verifier is not None})
         return server
 
     def default_budget(self, loop: ControlLoop, x: float, y: float) -> float:
@@ -420,9 +471,18 @@ class Run:
             if st.goal_reached and st.mode == Mode.STAND.value:
                 self.stop_reason = "goal reached"
                 break
-            if st.fell or (st.mode == Mode.DAMP.value and harness_released):
-                self.stop_reason = "fall" if st.fell else f"damped: {st.reason}"
+            if st.fell:
+                self.stop_reason = "fall"
                 break
+            if self.link is not None and self.link.exited:
+                self.stop_reason = self.link.exited
+                break
+            # in --sim a fault ends the run (a HIL result); an operator's e-stop or damp holds the latch until
+            # 'reset', as the robot always does (it stays up, damped, for an operator to reset)
+            if st.mode == Mode.DAMP.value and harness_released and self.args.sim and not self.operator_damped:
+                self.stop_reason = f"damped: {st.reason}"
+                break
+            self.watch_teleop()
             if not loop.alive:
                 self.stop_reason = "control loop died"
                 break
@@ -442,7 +502,21 @@ class Run:
         if not args.no_status:
             print()
         self.event("stop", {"reason": self.stop_reason})
-        return 0 if not loop.state.fell else 1
+        latched = loop.latched
+        faulted = self.stop_reason.startswith(FAULT_STOPS) or latched is not None
+        if faulted:
+            print(f"guidewalk-run: ended in a fault: {self.stop_reason}" + (f" (DAMP latched: {latched})" if latched else ""),
+                  file=sys.stderr)
+        return 1 if faulted else 0
+
+    def watch_teleop(self) -> None:
+        """A teleop server that stops answering is an event the operator sees (status, events.json)."""
+        if self.teleop is None:
+            return
+        serving = self.teleop.health()["serving"]
+        if serving != getattr(self, "_teleop_serving", True):
+            self.event("teleop_health", self.teleop.health())
+        self._teleop_serving = serving
 
     def final_extero_report(self) -> dict | None:
         if self.extero is None:
@@ -485,7 +559,9 @@ class Run:
         goal = f"{st.goal_distance:.2f} m" if st.goal_distance is not None else "-"
         x, y, yaw = st.pose
         return (f"{st.mode:7s} | t {self.clock.now() - self.t0:6.1f} s | pose ({x:5.2f}, {y:5.2f}, {yaw:5.2f}) | "
-                f"goal {goal} | tick p99 {p99} ms | overruns {s.overruns} | faults {len(st.faults)}")
+                f"goal {goal} | tick p99 {p99} ms | overruns {s.overruns} | faults {len(st.faults)}"
+                + (" | LATCHED: reset needed" if loop.latched and st.mode == Mode.DAMP.value else "")
+                + (" | TELEOP DOWN" if self.teleop is not None and not self.teleop.health()["serving"] else ""))
 
     @staticmethod
     def bus_report(loop: ControlLoop) -> dict:
@@ -594,6 +670,9 @@ def main(argv: list[str] | None = None) -> int:
         parse_scene_params(args.scene, args.seed, args.scene_params)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
+        if args.teleop_endpoint is not None:
+            cfg.teleop.endpoint = args.teleop_endpoint
+            cfg.validate()
     except ValueError as e:
         print(f"guidewalk-run: {e}", file=sys.stderr)
         return 2

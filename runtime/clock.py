@@ -34,6 +34,7 @@ class Clock(Protocol):
 
 
 class WallClock:
+    simulated = False
     """time.monotonic; ``sleep_until`` sleeps to ``spin_s`` before the deadline, then spins."""
 
     def now(self) -> float:
@@ -57,6 +58,7 @@ class WallClock:
 
 
 class SimClock:
+    simulated = True
     """Simulated time, advanced only by a lockstep driver.
 
     Threads that act on this time ``attach`` (the control loop, the supervisor). ``wait_idle`` is

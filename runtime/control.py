@@ -4,7 +4,10 @@ Each tick: wake (sleep until ``spin_us`` before the deadline, then spin), observ
 state, IMU, pose and exteroception; watchdogs; fall check), decide (state machine, policy in
 WALK), filter (safety layer), send. Wake, observe, infer and send times are recorded per tick.
 A tick that wakes later than ``overrun_ms`` re-sends the last safe command instead of computing;
-``overruns_to_damp`` consecutive ones damp the robot. Deadlines advance by whole periods, never by
+``overruns_to_damp`` consecutive ones damp the robot. An e-stop does not wait for a tick: the
+caller's thread puts damping on the bus at once (on the wall clock), and every later send of the
+loop is damping until the tick has latched DAMP. A fault's DAMP stays latched, across restarts too
+(``runtime.latch``), until a ``reset`` with the robot still. Deadlines advance by whole periods, never by
 "now + period", so there is no drift. Time comes from a ``runtime.clock.Clock``: the wall on the
 robot, simulated time in a lockstep rig; what the work costs is measured on the wall either way.
 
@@ -27,6 +30,7 @@ from drivers.robot import ROBOT, RobotDescription
 from policy.contract import PolicyContract, pose_command
 from runtime.clock import Clock, WallClock
 from runtime.config import RuntimeConfig
+from runtime.latch import LatchFile
 from runtime.policy_runner import PolicyRunner
 from runtime.safety import SafetyLayer, check_watchdogs
 from runtime.state_machine import Mode, StateMachine
@@ -112,7 +116,8 @@ class ControlLoop:
     def __init__(self, cfg: RuntimeConfig, bus: JointBus, imu: ImuSource, pose: PoseSource | None = None,
                  extero: ExteroSource | None = None, policy: PolicyRunner | None = None,
                  recorder: Any | None = None, robot: RobotDescription = ROBOT,
-                 on_event: Callable[[str, dict], None] | None = None, clock: Clock | None = None):
+                 on_event: Callable[[str, dict], None] | None = None, clock: Clock | None = None,
+                 latch: LatchFile | None = None):
         cfg.validate()
         self.clock = clock or WallClock()
         self.cfg, self.bus, self.imu, self.pose_src, self.extero = cfg, bus, imu, pose, extero
@@ -125,6 +130,9 @@ class ControlLoop:
         self._requests: list[tuple[str, str]] = []
         self._req_lock = threading.Lock()
         self._estop = threading.Event()
+        self._send_lock = threading.Lock()  # the tick's send and an e-stop's immediate damping
+        self._immediate_estop = not getattr(self.clock, "simulated", False)  # lockstep: the tick is the instant
+        self.latch = latch
         self._stop = threading.Event()
         self._goal: Goal | None = None
         self._halt_reason: str | None = None  # a halt asked for, for the control thread to place
@@ -137,6 +145,11 @@ class ControlLoop:
         self.required_inputs = {"joint_state", "imu"}
         self.rt_report: dict | None = None
         self._bus_unhealthy_since: float | None = None
+        latched = latch.read() if latch is not None else None
+        if latched is not None:  # a fault before a restart: stay damped until someone resets it
+            self.sm.request("damp", self.clock.now(), np.zeros(robot.num_joints), f"latched before restart: {latched}")
+            self.state.mode, self.state.reason = Mode.DAMP.value, self.sm.reason
+            self.state.faults.append(self.sm.reason)
 
     # --- thread-safe API for the slow side ---------------------------------------------------
     def request(self, op: str, reason: str = "") -> None:
@@ -144,8 +157,20 @@ class ControlLoop:
             self._requests.append((op, reason))
 
     def estop(self) -> None:
-        """Highest priority: checked first by the very next tick."""
+        """Highest priority: damping goes on the bus now, from the caller's thread (on the wall clock),
+        and the very next tick latches DAMP; until it has, every send of the loop is damping."""
         self._estop.set()
+        if self._immediate_estop and self._thread is not None:
+            self._send(self.safety.damping())
+
+    def _send(self, cmd: JointCommand) -> JointCommand:
+        """The one way a command reaches the bus: damping instead while an e-stop is pending."""
+        with self._send_lock:
+            if self._estop.is_set():
+                cmd = self.safety.damping()
+            self.bus.send(cmd)
+            self._last_cmd = cmd
+        return cmd
 
     def set_goal(self, goal: Goal | None) -> None:
         with self._goal_lock:
@@ -246,7 +271,7 @@ class ControlLoop:
         self._consecutive_overruns += 1
         self.stats.overrun(lateness)
         if self._last_cmd is not None and lateness * 1e3 > self.cfg.safety.overrun_ms:
-            self.bus.send(self._last_cmd)  # a late wake: re-send the last targets, compute nothing
+            self._send(self._last_cmd)  # a late wake: re-send the last targets, compute nothing
         if self._consecutive_overruns >= self.cfg.safety.overruns_to_damp and self.sm.mode != Mode.DAMP:
             self._fault(f"{self._consecutive_overruns} consecutive overruns", self.clock.now(), None)
 
@@ -254,13 +279,50 @@ class ControlLoop:
         self.sm.request("damp", t, q if q is not None else np.zeros(self.robot.num_joints), reason)
         self.state.faults.append(reason)
         self.on_event("fault", {"reason": reason})
-        if self.recorder is not None:  # the dump writes a file: keep it off the control thread
+        # files: keep them off the control thread (the latch, then the recorder's last 10 s)
+        if self.latch is not None:
+            threading.Thread(target=self.latch.set, args=(reason,), name="latch-write", daemon=True).start()
+        if self.recorder is not None:
             threading.Thread(target=self.recorder.dump, args=(reason,), name="fault-dump", daemon=True).start()
 
     def _send_damping(self, reason: str) -> None:
-        cmd = self.safety.damping()
-        self.bus.send(cmd)
-        self._last_cmd = cmd
+        self._send(self.safety.damping())
+
+    def reset_refusal(self, js=None, ages: dict[str, float | None] | None = None) -> str | None:
+        """Why a ``reset`` would be refused now (None: it would be granted): DAMP must be latched, the
+        joint state and IMU fresh, and every joint slower than ``reset_max_joint_speed_rad_s``. Safe to
+        call from any thread (it reads the drivers' latest samples)."""
+        if self.sm.mode != Mode.DAMP:
+            return f"nothing to reset: the robot is in {self.sm.mode.value}"
+        if ages is None:
+            now_ns, js, imu = self.clock.now_ns(), self.bus.latest(), self.imu.latest()
+            ages = {"joint_state": None if js is None else (now_ns - js.stamp_ns) / 1e6,
+                    "imu": None if imu is None else (now_ns - imu[0]) / 1e6}
+        w = self.cfg.watchdogs
+        for name, dog in (("joint_state", w.joint_state), ("imu", w.imu)):
+            age = ages.get(name)
+            if age is None or age > dog.max_age_ms:
+                return f"reset refused: {name} is {'missing' if age is None else f'{age:.0f} ms old'}"
+        fastest = float(np.max(np.abs(js.qd)))
+        limit = self.cfg.safety.reset_max_joint_speed_rad_s
+        if not fastest <= limit:
+            return f"reset refused: joints still moving ({fastest:.2f} rad/s > {limit:g} rad/s)"
+        return None
+
+    def _reset(self, js, ages: dict[str, float | None], t: float) -> tuple[bool, str]:
+        """Clear a latched DAMP back to PASSIVE (``reset_refusal`` says when it may)."""
+        refusal = self.reset_refusal(js, ages)
+        if refusal is not None:
+            return False, refusal
+        ok, why = self.sm.request("reset", t, js.q)
+        if ok and self.latch is not None:
+            self.latch.clear()
+        return ok, why
+
+    @property
+    def latched(self) -> str | None:
+        """Why DAMP is latched, or None when it is not."""
+        return self.sm.reason if self.sm.mode == Mode.DAMP else None
 
     def _tick(self, wake: float, lateness: float) -> None:
         now_ns = self.clock.now_ns()
@@ -282,9 +344,9 @@ class ControlLoop:
         t_obs = time.perf_counter()
         # -- decide: e-stop first, then watchdogs, falls, requests
         if self._estop.is_set():
-            self._estop.clear()
             if sm.mode != Mode.DAMP:
                 self._fault("e-stop", wake, q)
+            self._estop.clear()  # DAMP is latched now: the machine itself keeps the bus damped
         required = set(self.required_inputs)
         if sm.mode == Mode.WALK:
             required |= {"odometry"}
@@ -313,10 +375,10 @@ class ControlLoop:
         with self._req_lock:
             requests, self._requests = self._requests, []
         for op, reason in requests:
-            if js is None and op == "stand":
+            if js is None and op in ("stand", "reset"):
                 self.on_event("rejected", {"op": op, "reason": "no joint state yet"})
                 continue
-            ok, why = sm.request(op, wake, q, reason)
+            ok, why = self._reset(js, ages, wake) if op == "reset" else sm.request(op, wake, q, reason)
             self.on_event("request", {"op": op, "accepted": ok, "reason": why})
             if ok and op == "stand" and sm.mode == Mode.STANDUP:
                 self.safety.reset(q)
@@ -334,8 +396,7 @@ class ControlLoop:
         if sm.mode not in (Mode.DAMP, Mode.PASSIVE):
             cmd = self.safety.filter(cmd, q, self.cfg.period_s)
         # -- send
-        self.bus.send(cmd)
-        self._last_cmd = cmd
+        cmd = self._send(cmd)
         t_send = time.perf_counter()
         s2c = None if js is None else (now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
         self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c)

@@ -21,7 +21,16 @@ class SimLink:
     endpoint: str
     child: subprocess.Popen | None = None
 
+    @property
+    def exited(self) -> str | None:
+        """How the emulator child ended, or None while it runs (or when it is not ours)."""
+        if self.child is None or self.child.poll() is None:
+            return None
+        return f"the emulator exited with code {self.child.returncode}"
+
     def control(self, op: str, **kw) -> dict:
+        if self.exited:  # no 10 s wait on a child that is gone
+            raise RuntimeError(self.exited)
         rep = request(self.session, self.keys.sim_control, {"op": op, **kw}, timeout_s=10.0)
         if not rep.get("ok"):
             raise RuntimeError(f"emulator refused {op}: {rep.get('error')}")

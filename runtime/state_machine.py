@@ -2,7 +2,9 @@
 
 The machine produces the pre-safety joint command for the current mode. Switches between driven
 modes blend targets and gains with a cosine ramp from where the last command was, so targets
-never jump; DAMP (kp = 0) is immediate and latched until a stand request.
+never jump; DAMP (kp = 0) is immediate and latched, as a hardware e-stop is: ``stand`` and ``walk``
+are refused until a ``reset`` (which the control loop grants only with the robot still) returns
+the machine to PASSIVE, from where ``stand`` stands it up again.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from runtime.config import RuntimeConfig
 
 NUM_POLICY = 26
 NO_POLICY = "no trained policy armed (none installed, or --stand-only): STAND only"
+LATCHED = "DAMP is latched ({}): send 'reset' with the robot still, then 'stand'"
 
 
 class Mode(str, Enum):
@@ -62,8 +65,15 @@ class StateMachine:
         if op in ("damp", "estop"):
             self._enter(Mode.DAMP, t, reason or op)
             return True, "damping"
+        if op == "reset":
+            if m != Mode.DAMP:
+                return False, f"nothing to reset: the robot is in {m.value}"
+            self._enter(Mode.PASSIVE, t, reason or "reset")
+            return True, "reset: PASSIVE, 'stand' stands up"
+        if m == Mode.DAMP and op in ("stand", "walk"):
+            return False, LATCHED.format(self.reason)
         if op == "stand":
-            if m in (Mode.PASSIVE, Mode.DAMP):
+            if m == Mode.PASSIVE:
                 self._enter(Mode.STANDUP, t, reason or "stand requested", q_measured)
                 return True, "standing up"
             if m == Mode.WALK:

@@ -1,10 +1,18 @@
 """Teleop server: strict, rate-limited operator requests over zenoh, plus a 10 Hz status stream.
 
-Requests arrive on a queryable (``keys.teleop``) as TELEOP_REQ JSON, one answer thread validates
-them against ``TeleopBounds`` and the current pose, hands accepted ones to the runtime's ``handle``
-and replies TELEOP_REP ``{"accepted", "reason", "op", "seq"}`` (plus ``"status"`` for op status).
-Nothing is trusted: every field is type-, finiteness- and range-checked and unknown fields are
-refused, so a typo never turns into motion. E-stops skip the rate limit and jump the queue.
+Each role (``runtime.roles``) has its own queryable, ``<prefix>/teleop/<role>``; requests arrive as
+TELEOP_REQ JSON. One answer thread validates them against the role, ``TeleopBounds`` and the current
+pose, hands accepted ones to the runtime's ``handle`` and replies TELEOP_REP
+``{"accepted", "reason", "op", "seq"}`` (plus ``"status"`` for op status). Nothing is trusted: the
+size is checked before anything is read, the JSON's depth and members are bounded, every field is
+type-, finiteness- and range-checked and unknown fields are refused, so a typo never turns into motion.
+
+Load cannot starve the robot: zenoh holds each role's requests in a ring (it drops the oldest of a
+flood in its own threads, with no Python and no GIL), and the answer thread takes at most
+``max_processed_hz`` of them per second. The e-stop role's ring is drained first, e-stops skip the
+rate limit, and an e-stop on the operator's key jumps that queue. A failure in one request is
+answered and counted; a dead answer thread is restarted by the status thread, and both show in
+``health()`` and in the events.
 """
 from __future__ import annotations
 
@@ -21,17 +29,19 @@ import zenoh
 
 from drivers import wire
 from drivers.zenoh_link import Keys
+from runtime.roles import ALL_OPS, ROLE_OPS, ROLES, role_key
+from runtime.teleop_auth import AUTH_FIELDS, AuthError, RequestVerifier
 
 log = logging.getLogger(__name__)
 
-OPS = frozenset({"goal", "cancel", "estop", "stand", "walk", "damp", "status"})
+OPS = ALL_OPS
 _COMMON = frozenset({"op", "client", "seq"})
 _GOAL_REQUIRED = _COMMON | {"x", "y", "yaw"}
 _GOAL_OPTIONAL = frozenset({"time_budget_s"})
 _CLIENT = re.compile(r"^[A-Za-z0-9_.:@-]{1,64}$")
 _MAX_SEQ = 2**53
 _NO_POSE = (math.nan, math.nan, math.nan)
-_MAX_PENDING = 256  # queued requests beyond this are refused at once (e-stops never are)
+_RING = {"operator": 64, "observer": 16, "estop": 16}  # queries zenoh holds per role before dropping the oldest
 
 
 @dataclass(frozen=True)
@@ -46,6 +56,7 @@ class TeleopBounds:
     min_interval_s: float = 0.05  # per client, between admitted requests
     max_rate_hz: float = 20.0  # all clients together (token bucket refill)
     burst: int = 10  # token bucket size
+    max_processed_hz: float = 400.0  # requests read and answered per second, whatever arrives (GIL budget)
 
 
 @dataclass(frozen=True)
@@ -95,6 +106,7 @@ def parse_request(body: dict[str, Any], bounds: TeleopBounds,
     if not isinstance(op, str) or op not in OPS:
         raise TeleopRejected("unknown_op", f"op {op!r:.40} is not one of {sorted(OPS)}")
     required, optional = (_GOAL_REQUIRED, _GOAL_OPTIONAL) if op == "goal" else (_COMMON, frozenset())
+    optional = optional | AUTH_FIELDS  # checked by the verifier, when the robot requires signatures
     missing = sorted(required - body.keys())
     if missing:
         raise TeleopRejected("missing_field", f"{op} needs {', '.join(missing)}")
@@ -125,13 +137,32 @@ def parse_request(body: dict[str, Any], bounds: TeleopBounds,
     return TeleopRequest(op, client, seq, x, y, math.remainder(yaw, 2.0 * math.pi), budget)
 
 
+class TokenBucket:
+    """``rate_hz`` tokens a second, at most ``burst`` saved up."""
+
+    def __init__(self, rate_hz: float, burst: int):
+        self.rate_hz, self.burst = rate_hz, burst
+        self._tokens = float(burst)
+        self._refilled = time.monotonic()
+
+    def take(self, now: float) -> bool:
+        self._tokens = min(float(self.burst), self._tokens + (now - self._refilled) * self.rate_hz)
+        self._refilled = now
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+    def refund(self) -> None:
+        self._tokens = min(float(self.burst), self._tokens + 1.0)
+
+
 class RateLimiter:
     """Per-client minimum interval plus an overall token bucket; only admitted requests count."""
 
     def __init__(self, min_interval_s: float, rate_hz: float, burst: int):
         self.min_interval_s, self.rate_hz, self.burst = min_interval_s, rate_hz, burst
-        self._tokens = float(burst)
-        self._refilled = time.monotonic()
+        self._bucket = TokenBucket(rate_hz, burst)
         self._last: dict[str, float] = {}
 
     def admit(self, client: str, now: float) -> None:
@@ -139,11 +170,8 @@ class RateLimiter:
         last = self._last.get(client)
         if last is not None and now - last < self.min_interval_s:
             raise TeleopRejected("rate_limited", f"{client} sent again within {self.min_interval_s:g} s")
-        self._tokens = min(float(self.burst), self._tokens + (now - self._refilled) * self.rate_hz)
-        self._refilled = now
-        if self._tokens < 1.0:
+        if not self._bucket.take(now):
             raise TeleopRejected("rate_limited", f"over {self.rate_hz:g} requests/s overall")
-        self._tokens -= 1.0
         self._last[client] = now
         if len(self._last) > 1024:  # forget clients whose interval has passed: the table stays small
             self._last = {c: t for c, t in self._last.items() if now - t < self.min_interval_s}
@@ -152,6 +180,7 @@ class RateLimiter:
 @dataclass(eq=False)  # identity: pending.remove() must take out this very query
 class _Incoming:
     query: zenoh.Query
+    role: str  # the role whose key it came on
     body: dict[str, Any] | None  # None: undecodable, see error
     error: wire.WireError | None = None
 
@@ -166,46 +195,71 @@ def _echo(body: dict[str, Any] | None, name: str, kind: type) -> Any:
 
 
 class TeleopServer:
-    """Answers teleop requests on ``keys.teleop`` and publishes ``status()`` on ``keys.status``.
+    """Answers teleop requests on each role's key and publishes ``status()`` on ``keys.status``.
 
     ``handle``, ``status`` and ``pose`` are called from the server's own threads (never zenoh's),
     so they must be thread-safe and quick; ``handle`` returns (accepted, reason). ``status`` requests
-    are answered from ``status()`` without calling ``handle``. The session stays the caller's.
+    are answered from ``status()`` without calling ``handle``. With a ``verifier`` every request must be
+    signed (``runtime.teleop_auth``) and may do only what both its key's role and its certificate's role
+    allow. The session stays the caller's. ``on_event(kind, data)`` hears of restarts.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, bounds: TeleopBounds,
                  handle: Callable[[TeleopRequest], tuple[bool, str]], status: Callable[[], dict],
-                 pose: Callable[[], tuple[float, float, float]], status_rate_hz: float = 10.0):
+                 pose: Callable[[], tuple[float, float, float]], status_rate_hz: float = 10.0,
+                 verifier: RequestVerifier | None = None, on_event: Callable[[str, dict], None] | None = None):
         self.session, self.keys, self.bounds = session, keys, bounds
         self._handle, self._status, self._pose = handle, status, pose
+        self._verifier = verifier
+        self._on_event = on_event or (lambda kind, data: None)
         self._period = 1.0 / status_rate_hz
         self._limiter = RateLimiter(bounds.min_interval_s, bounds.max_rate_hz, bounds.burst)
+        # what the answer thread may read per second from each role's ring (the e-stop role's apart)
+        self._budgets = {role: TokenBucket(bounds.max_processed_hz * share, max(4, int(bounds.max_processed_hz * share / 20)))
+                         for role, share in (("operator", 1.0), ("observer", 0.25), ("estop", 0.5))}
         self._rep_seq, self._status_seq = wire.Sequencer(), wire.Sequencer()
         self._lock = threading.Lock()
         self._accepted: Counter[str] = Counter()  # per op
         self._rejected: Counter[str] = Counter()  # per reason code
         self._status_errors = 0
+        self._restarts = 0
+        self._last_error: str | None = None
         self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        self._answer: threading.Thread | None = None
+        self._status_thread: threading.Thread | None = None
+        self._queryables: dict[str, Any] = {}
+        self.serving = False  # True from start() until stop() began: requests are being taken
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
-        self._queryable = self.session.declare_queryable(self.keys.teleop, zenoh.handlers.FifoChannel(64))
+        self._queryables = {role: self.session.declare_queryable(role_key(self.keys.prefix, role),
+                                                                 zenoh.handlers.RingChannel(_RING[role]))
+                            for role in ROLES}
         self._publisher = self.session.declare_publisher(self.keys.status)
         self._stop.clear()
-        self._threads = [threading.Thread(target=self._serve, name="teleop-answer", daemon=True),
-                         threading.Thread(target=self._publish_status, name="teleop-status", daemon=True)]
-        for t in self._threads:
-            t.start()
+        self._answer = self._spawn_answer()
+        self._status_thread = threading.Thread(target=self._publish_status, name="teleop-status", daemon=True)
+        self._status_thread.start()
+        self.serving = True
+
+    def _spawn_answer(self) -> threading.Thread:
+        t = threading.Thread(target=self._serve, name="teleop-answer", daemon=True)
+        t.start()
+        return t
 
     def stop(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
-        if self._threads:
-            self._queryable.undeclare()
+        """Stop taking requests at once, then the threads, then the queryables."""
+        self.serving = False
+        self._stop.set()  # the answer thread takes nothing more; what waits in the rings is dropped below
+        for t in (self._answer, self._status_thread):
+            if t is not None:
+                t.join(timeout=2.0)
+        for q in self._queryables.values():
+            q.undeclare()
+        self._queryables = {}
+        if self._status_thread is not None:
             self._publisher.undeclare()
-        self._threads = []
+        self._answer = self._status_thread = None
 
     def __enter__(self) -> "TeleopServer":
         self.start()
@@ -220,42 +274,101 @@ class TeleopServer:
             return {"accepted": dict(self._accepted), "rejected": dict(self._rejected),
                     "status_errors": self._status_errors}
 
+    def health(self) -> dict[str, Any]:
+        """Whether requests are being answered (an operator must never see a healthy robot that cannot
+        be e-stopped), how often the answer thread was restarted, and its last failure."""
+        alive = self._answer is not None and self._answer.is_alive()
+        with self._lock:
+            return {"serving": self.serving and alive, "restarts": self._restarts, "last_error": self._last_error,
+                    "signed": self._verifier is not None}
+
     # --- requests ---------------------------------------------------------------------------
     def _serve(self) -> None:
         pending: deque[_Incoming] = deque()
         while not self._stop.is_set():
-            self._drain(pending)
-            if not pending:
-                time.sleep(0.001)
-                continue
-            item = next((p for p in pending if p.is_estop), pending[0])
-            pending.remove(item)
             try:
-                self._answer(item)
-            except Exception:  # one bad request must never take the teleop channel down
-                log.exception("teleop request failed")
+                self._serve_once(pending)
+            except Exception as e:  # a zenoh call that failed: count it and carry on taking requests
+                log.exception("teleop answer loop failed; it goes on")
+                with self._lock:
+                    self._last_error = f"{type(e).__name__}: {e}"[:200]
+                    self._rejected["internal_error"] += 1
+                time.sleep(0.01)
 
-    def _drain(self, pending: deque[_Incoming]) -> None:
-        """Move every query zenoh holds into our queue, so its threads never wait on us."""
-        while (query := self._queryable.try_recv()) is not None:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                _, msg = wire.decode(payload, wire.MsgType.TELEOP_REQ)
-                item = _Incoming(query, msg.body)
-            except wire.WireError as e:
-                item = _Incoming(query, None, e)
-            if len(pending) >= _MAX_PENDING and not item.is_estop:
-                self._reject(item, TeleopRejected("overloaded", "too many queued requests"))
+    def _serve_once(self, pending: deque[_Incoming]) -> None:
+        """One step: e-stops first, then a batch of the other roles' requests, one answered."""
+        if self._take("estop", pending, estop_only=True):
+            return
+        if not pending:
+            for role in ("operator", "observer"):
+                self._take(role, pending)
+        if not pending:
+            time.sleep(0.001)
+            return
+        item = next((p for p in pending if p.is_estop), pending[0])
+        pending.remove(item)
+        self._answer_safely(item)
+
+    def _take(self, role: str, pending: deque[_Incoming], estop_only: bool = False) -> bool:
+        """Move up to the processing budget's worth of one role's queries into ``pending`` (the e-stop
+        role's are answered at once); True if any came. Beyond the budget they wait in zenoh's ring."""
+        queryable = self._queryables.get(role)
+        took = False
+        budget = self._budgets[role]
+        while queryable is not None:
+            if not budget.take(time.monotonic()):
+                time.sleep(0.001)  # over budget: zenoh's ring absorbs the rest, without the GIL
+                return took
+            query = queryable.try_recv()
+            if query is None:
+                budget.refund()
+                return took
+            took = True
+            item = self._incoming(query, role)
+            if estop_only:
+                self._answer_safely(item)
             else:
                 pending.append(item)
+                if len(pending) >= 8:
+                    return took
+        return took
 
-    def _answer(self, item: _Incoming) -> None:
+    def _incoming(self, query: zenoh.Query, role: str) -> _Incoming:
+        """Decode one query, refusing an oversized payload before a byte of it is copied."""
+        payload = query.payload
+        size = 0 if payload is None else len(payload)
+        cap = wire.HEADER_SIZE + wire.MAX_JSON_BYTES[wire.MsgType.TELEOP_REQ]
+        if size > cap:
+            return _Incoming(query, role, None, wire.WireError("too_large", f"request of {size} bytes (max {cap})"))
+        try:
+            _, msg = wire.decode(payload.to_bytes() if payload is not None else b"", wire.MsgType.TELEOP_REQ)
+            return _Incoming(query, role, msg.body)
+        except wire.WireError as e:
+            return _Incoming(query, role, None, e)
+
+    def _answer_safely(self, item: _Incoming) -> None:
+        try:
+            self._answer_one(item)
+        except Exception as e:  # one bad request must never take the teleop channel down
+            log.exception("teleop request failed")
+            with self._lock:
+                self._last_error = f"{type(e).__name__}: {e}"[:200]
+            try:
+                self._reject(item, TeleopRejected("internal_error", type(e).__name__))
+            except Exception:
+                log.debug("could not answer a failed request", exc_info=True)
+
+    def _answer_one(self, item: _Incoming) -> None:
         if item.error is not None:
             self._reply(item, None, None, item.error.reason, str(item.error))
             return
         try:
+            role = self._authorised_role(item)
             pose = self._goal_pose() if item.body.get("op") == "goal" else _NO_POSE
             req = parse_request(item.body, self.bounds, pose)
+            if req.op not in ROLE_OPS[role]:
+                raise TeleopRejected("forbidden", f"{req.op} is not allowed to the {role} role "
+                                                  f"(it may: {', '.join(sorted(ROLE_OPS[role]))})")
             if req.op != "estop":
                 self._limiter.admit(req.client, time.monotonic())
         except TeleopRejected as e:
@@ -271,6 +384,18 @@ class TeleopServer:
             self._reject(item, TeleopRejected("handler_error", f"{type(e).__name__}: {e}"), req)
             return
         self._reply(item, req.op, req.seq, None if ok else "refused", str(reason))
+
+    def _authorised_role(self, item: _Incoming) -> str:
+        """The role this request may act with: its key's, narrowed to its certificate's when signed."""
+        if self._verifier is None:
+            return item.role
+        try:
+            _, cert_role = self._verifier.verify(item.body)
+        except AuthError as e:
+            raise TeleopRejected("unauthenticated", str(e)) from None
+        if cert_role != item.role:
+            raise TeleopRejected("forbidden", f"a {cert_role} certificate on the {item.role} key")
+        return cert_role
 
     def _goal_pose(self) -> tuple[float, float, float]:
         """Only goals need the pose, so a failing ``pose()`` can never hold up an e-stop."""
@@ -294,18 +419,30 @@ class TeleopServer:
             else:
                 self._rejected[rejected] += 1
         body = {"accepted": rejected is None, "reason": reason, "op": op, "seq": seq, **(extra or {})}
-        item.query.reply(self.keys.teleop, wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REP, body),
-                                                       self._rep_seq.next()))
+        item.query.reply(role_key(self.keys.prefix, item.role),
+                         wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REP, body), self._rep_seq.next()))
         item.query.drop()
 
-    # --- status -----------------------------------------------------------------------------
+    # --- status and supervision ------------------------------------------------------------
+    def _supervise(self) -> None:
+        """Restart a dead answer thread (it catches per request, so only a bug can kill it)."""
+        if self._stop.is_set() or self._answer is None or self._answer.is_alive():
+            return
+        with self._lock:
+            self._restarts += 1
+            n = self._restarts
+        log.error("teleop answer thread died; restarting it (restart %d)", n)
+        self._on_event("teleop_restarted", {"restarts": n})
+        self._answer = self._spawn_answer()
+
     def _publish_status(self) -> None:
         logged: set[str] = set()
         due = time.monotonic()
         while not self._stop.wait(max(0.0, due - time.monotonic())):
             due = max(due + self._period, time.monotonic())  # no catch-up bursts after a stall
             try:
-                msg = wire.JsonMsg(wire.MsgType.STATUS, wire.json_safe(self._status()))
+                self._supervise()
+                msg = wire.JsonMsg(wire.MsgType.STATUS, wire.json_safe({**self._status(), "teleop": self.health()}))
                 self._publisher.put(wire.encode(msg, self._status_seq.next()))
             except Exception as e:  # a bad status() must not stop the stream for good
                 with self._lock:

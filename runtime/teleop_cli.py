@@ -1,5 +1,9 @@
 """guidewalk-teleop: send one operator request to a running GuideWalk runtime, or watch its status.
 
+On loopback no credentials are needed. Off loopback (``--endpoint tls/HOST:PORT``) give the client's
+``--key``, ``--cert`` and ``--ca`` (``guidewalk-credentials`` makes them): the link is mutual TLS and
+every request is signed with that key; the role is the certificate's.
+
 Exit codes: 0 accepted, 1 rejected (the reason is printed), 2 no answer or usage error.
 """
 from __future__ import annotations
@@ -9,6 +13,7 @@ import json
 import math
 import os
 import signal
+from pathlib import Path
 import sys
 import threading
 import time
@@ -17,7 +22,8 @@ from typing import Any
 import zenoh
 
 from drivers import wire
-from drivers.zenoh_link import DEFAULT_TELEOP_PORT, Keys, loopback_endpoint, open_session, request_raw
+from drivers.zenoh_link import DEFAULT_TELEOP_PORT, Keys, TlsFiles, loopback_endpoint, open_session, request_raw
+from runtime.roles import ROLE_OPS, ROLES, role_key
 
 EXIT_ACCEPTED, EXIT_REJECTED, EXIT_NO_ANSWER = 0, 1, 2
 
@@ -61,12 +67,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="guidewalk", help="key namespace (default %(default)s)")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer (default %(default)s)")
     p.add_argument("--client", default=f"cli-{os.getpid()}", help="client id (rate limits are per client)")
+    p.add_argument("--role", choices=ROLES, default=None,
+                   help="the role to ask as (default: the certificate's; on loopback operator, or estop for estop)")
+    p.add_argument("--key", type=Path, help="client private key (TLS and request signing)")
+    p.add_argument("--cert", type=Path, help="client certificate")
+    p.add_argument("--ca", type=Path, help="the robot's CA certificate")
     sub = p.add_subparsers(dest="op", required=True)
     goal = sub.add_parser("goal", help="walk to X Y (m) facing YAW (rad), odometry frame")
     for name in ("x", "y", "yaw"):
         goal.add_argument(name, type=_finite, metavar=name.upper())
     goal.add_argument("--time", type=_finite, dest="time_budget_s", help="time budget in seconds")
-    for op, what in (("cancel", "drop the current goal"), ("estop", "emergency stop"),
+    for op, what in (("cancel", "drop the current goal"), ("estop", "emergency stop (latches DAMP)"),
+                     ("reset", "clear a latched DAMP (robot still) back to PASSIVE"),
                      ("stand", "stand still"), ("walk", "resume walking"), ("damp", "damp the motors")):
         sub.add_parser(op, help=what)
     status = sub.add_parser("status", help="print the latest status")
@@ -112,20 +124,46 @@ def _follow(session: zenoh.Session, keys: Keys, timeout_s: float) -> int:
         sub.undeclare()
 
 
+def _role(args: argparse.Namespace, signer) -> str:
+    """The role to ask as: the certificate's if signed; else --role, or the narrowest that may do the op."""
+    if signer is not None:
+        if args.role is not None and args.role != signer.role:
+            raise ValueError(f"--role {args.role}: the certificate is a {signer.role}'s")
+        return signer.role
+    if args.role is not None:
+        return args.role
+    return "estop" if args.op == "estop" else "operator"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     keys = Keys(args.prefix)
+    files = (args.key, args.cert, args.ca)
     try:
-        session = open_session(connect=[args.endpoint])
-    except ValueError as e:  # a malformed --endpoint
-        print(e, file=sys.stderr)
+        if any(files) and not all(files):
+            raise ValueError("--key, --cert and --ca go together")
+        tls = TlsFiles(args.ca, args.key, args.cert).validate() if all(files) else None
+        signer = None
+        if tls is not None:
+            from runtime.teleop_auth import RequestSigner
+
+            signer = RequestSigner(args.key, args.cert)
+        role = _role(args, signer)
+        if args.op not in ROLE_OPS[role]:
+            raise ValueError(f"a {role} may not {args.op} (it may: {', '.join(sorted(ROLE_OPS[role]))})")
+        session = open_session(connect=[args.endpoint], tls=tls)
+    except ValueError as e:  # a malformed --endpoint, missing or unsafe credentials
+        print(f"guidewalk-teleop: {e}", file=sys.stderr)
         return EXIT_NO_ANSWER
     try:
         if args.op == "status" and args.follow:
             return _follow(session, keys, args.timeout)
-        payload = wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, _request_body(args)), 1)
+        body = _request_body(args)
+        if signer is not None:
+            body = signer.sign(body)
+        payload = wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, body), 1)
         try:
-            rep = query(session, keys.teleop, payload, args.timeout)
+            rep = query(session, role_key(args.prefix, role), payload, args.timeout)
         except (TimeoutError, wire.WireError) as e:
             print(f"no answer: {e}", file=sys.stderr)
             return EXIT_NO_ANSWER

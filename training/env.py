@@ -136,6 +136,10 @@ class EnvConfig:
     gain_blend_step: float = 0.05
     gain_blend_fall_rate: float = 0.15  # lower the blend when fewer episodes than this end in a fall
     gain_blend_window: int = 256  # episode ends per fall-rate check of the gain curriculum
+    # Which episode ends the gain curriculum counts: "all", or "flat" (only robots on flat tiles). The
+    # terrain curriculum keeps every other robot at a level it falls on about half the time, so over all
+    # robots the fall rate never drops below the threshold and the blend stalls short of the policy gains.
+    gain_blend_terrain: str = "all"
     # Residual teacher: leg targets = planned reference gait at (phase, command) + scale * action, so
     # stepping forward is the zero-action behaviour and PPO learns balance corrections around it
     # (training.md 9: from-scratch PPO on a CPU budget stands still). The reference is in the
@@ -293,6 +297,9 @@ class KuavoLocoEnv(VecEnv):
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:
             raise ValueError(f"level_rule must be one of {LEVEL_RULES}, not {cfg.level_rule!r}")
+        if cfg.gain_blend_terrain not in ("all", "flat"):
+            raise ValueError(f"gain_blend_terrain must be 'all' or 'flat', not {cfg.gain_blend_terrain!r}")
+        self._flat_type = list(cfg.terrain.types).index("flat") if "flat" in cfg.terrain.types else -1
         self._type_p = self._type_shares(cfg)
         cfg.commands.validate()
         self.layout = self.backend.layout
@@ -493,6 +500,8 @@ class KuavoLocoEnv(VecEnv):
         ref = self.ref.joint_targets(self.phase, self.commands[:, 0], self.commands[:, 1])
         origin = np.tile(self.default_q, (self.num_envs, 1))
         origin[:, LEGS] = ref[:, LEGS]
+        if self.cfg.arms_active:  # the arms swing as the reference (and the AMP motion data) do
+            origin[:, ARMS] = ref[:, ARMS]
         return origin
 
     def _as_residual(self, actions: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -661,7 +670,8 @@ class KuavoLocoEnv(VecEnv):
             down = walked < 0.25 * self.commands[done_ids, 0] * cfg.episode_s
         lvl = self.level[done_ids] + up.astype(int) - (down & ~up).astype(int)
         self.level[done_ids] = np.clip(lvl, 0, cfg.terrain.levels - 1)
-        self._fall_history.extend(self._terminated[done_ids].tolist())
+        counted = done_ids if cfg.gain_blend_terrain == "all" else done_ids[self.tile_type[done_ids] == self._flat_type]
+        self._fall_history.extend(self._terminated[counted].tolist())
         if len(self._fall_history) >= cfg.gain_blend_window:
             if np.mean(self._fall_history) < cfg.gain_blend_fall_rate and self.gain_blend > 0:
                 self.set_gain_blend(self.gain_blend - cfg.gain_blend_step)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import time
 from dataclasses import asdict, replace
@@ -19,7 +20,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
-from training.env import CommandConfig, EnvConfig, KuavoLocoEnv
+from training.env import ARMS, CommandConfig, EnvConfig, KuavoLocoEnv
 from training.rewards import RewardConfig
 from training.terrain import TerrainConfig
 
@@ -41,7 +42,8 @@ PRESETS: dict[str, dict] = {
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True, hills=True),
                     amp=True, residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
-                    commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress"),
+                    commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress",
+                    arms_active=True, gain_blend_terrain="flat", gain_blend_window=64),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
         # rate at its 1e-5 floor for most of the first 480 iterations
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
@@ -87,6 +89,29 @@ def train_config(preset: str, amp: bool = True, amp_data: str | None = None) -> 
     }
 
 
+def activate_arms(runner: OnPolicyRunner, arm_std: float = 0.2) -> None:
+    """Hand the arms to a teacher trained with them held: its arm outputs start at zero (the arms follow
+    the reference swing) with the initial exploration noise, and its normalisers stop dividing by zero.
+
+    While the arms were held their outputs were ignored, so PPO's entropy bonus grew their std to ~e^20
+    and the held arms' last actions had a variance of zero; either would throw the robot on the first step.
+    """
+    actor = runner.alg.actor
+    last = actor.mlp[-1]
+    with torch.no_grad():
+        last.weight[ARMS] = 0.0
+        last.bias[ARMS] = 0.0
+        actor.distribution.log_std_param[ARMS] = math.log(arm_std)
+        for model in (actor, runner.alg.critic):
+            norm = getattr(model, "obs_normalizer", None)
+            if norm is None or not hasattr(norm, "_std"):
+                continue
+            dead = norm._std < 1e-6  # constant entries: the held arms' last actions (and true constants)
+            norm._mean[dead] = 0.0
+            norm._var[dead] = arm_std ** 2
+            norm._std[dead] = arm_std
+
+
 def _weights(env: KuavoLocoEnv) -> list[float] | None:
     return None if env.cfg.type_weights is None else [float(w) for w in env.cfg.type_weights]
 
@@ -119,6 +144,8 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         infos = runner.load(str(ckpt)) or {}  # restores the next learning iteration to run
         env.vx_max, env.wz_max = infos.get("vx_max", env.vx_max), infos.get("wz_max", env.wz_max)
         env.set_gain_blend(infos.get("gain_blend", env.gain_blend))
+        if ecfg.arms_active and not infos.get("arms_active", False):
+            activate_arms(runner)
         if len(infos.get("levels", [])) == env.num_envs:
             env.level[:] = infos["levels"]
             # a robot's level belongs to its terrain type; a checkpoint from before types were saved, or
@@ -141,7 +168,8 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
                                    "levels": env.level.tolist(), "tile_types": env.tile_type.tolist(),
                                    "type_weights": _weights(env), "gain_blend": env.gain_blend, "wall_s": time.time() - t0,
-                                   "residual_reference": env.cfg.residual_reference})
+                                   "residual_reference": env.cfg.residual_reference,
+                                   "arms_active": env.cfg.arms_active})
     bar.close()
     env.close()
     return ckpt

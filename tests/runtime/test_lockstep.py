@@ -12,6 +12,7 @@ import pytest
 
 from drivers import wire
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
+from runtime.roles import role_key
 from runtime import teleop_cli
 from runtime.clock import ClockStopped, SimClock
 
@@ -148,7 +149,7 @@ def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
         # two cancels back to back from one session (a halt can end within 0.5 s: no session start between)
         session = open_session(connect=[endpoint])
         try:
-            first, again = (teleop_cli.query(session, Keys("guidewalk").teleop, wire.encode(wire.JsonMsg(
+            first, again = (teleop_cli.query(session, role_key("guidewalk", "operator"), wire.encode(wire.JsonMsg(
                 wire.MsgType.TELEOP_REQ, {"op": "cancel", "client": client, "seq": 1}), 1), 60.0)
                 for client in ("first", "again"))
         finally:

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from drivers import wire
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, wait_for_queryable
+from runtime.roles import role_key
 from runtime.teleop import TeleopBounds, TeleopRejected, TeleopRequest, TeleopServer, parse_request
 from runtime.teleop_cli import format_status, query
 
@@ -59,7 +60,7 @@ class Rig:
         return self.ask_raw(wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, body), 1))
 
     def ask_raw(self, payload: bytes) -> dict[str, Any]:
-        return query(self.client, self.keys.teleop, payload, timeout_s=5.0)
+        return query(self.client, role_key(self.keys.prefix, "operator"), payload, timeout_s=5.0)
 
 
 @pytest.fixture
@@ -188,9 +189,9 @@ def test_rate_limit_rejects_a_burst_but_estop_goes_through(rig: Rig) -> None:
 
 def test_estop_jumps_the_queue(rig: Rig) -> None:
     rig.goal_delay_s = 0.3
-    assert wait_for_queryable(rig.client, rig.keys.teleop, 30.0)  # the raw gets below do not wait for it
+    assert wait_for_queryable(rig.client, role_key(rig.keys.prefix, "operator"), 30.0)  # the raw gets below do not wait for it
     def send(body: dict[str, Any]) -> Any:
-        return rig.client.get(rig.keys.teleop, timeout=5.0,
+        return rig.client.get(role_key(rig.keys.prefix, "operator"), timeout=5.0,
                               payload=wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, body), 1))
     first = send(_goal("a"))
     time.sleep(0.1)  # the handler is now busy with goal a
@@ -222,6 +223,8 @@ def test_status_is_published_at_10_hz_and_answered_on_request(rig: Rig) -> None:
     period_s = statistics.median(b.stamp_ns - a.stamp_ns for a, b in zip(headers, headers[1:])) * 1e-9
     assert 0.09 <= period_s <= 0.11 and 8 <= len(headers) <= 17, (period_s, len(headers))
     assert [h.seq for h in headers] == list(range(headers[0].seq, headers[0].seq + len(headers)))
+    teleop = bodies[-1].pop("teleop")  # the server's own health rides along
+    assert teleop == {"serving": True, "restarts": 0, "last_error": None, "signed": False}
     assert bodies[-1] == {**STATUS, "battery": None}  # NaN goes out as null: strict JSON
     assert format_status(bodies[-1]) == STATUS_LINE
     rep = rig.ask({"op": "status", "client": "s", "seq": 9})
