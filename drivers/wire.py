@@ -14,7 +14,8 @@ Every message = 24-byte header + payload, little-endian::
 
 Payloads (float32 unless stated; n = joint count, always the robot's 28 in robot order):
 - JOINT_CMD    u8 n, 3 pad, then q[n], qd[n], kp[n], kd[n], tau_ff[n]
-- JOINT_STATE  u8 n, u8 flags (bit0 motors damping: command timeout), 2 pad, u32 applied_cmd_seq,
+- JOINT_STATE  u8 n, u8 flags (bit0 motors damping: command timeout; bit1 the applied command damps
+               every joint, kp = 0), 2 pad, u32 applied_cmd_seq,
                u64 applied_cmd_stamp_ns, u64 applied_at_ns, then q[n], qd[n], tau[n]
 - IMU          gyro[3] rad/s (body), acc[3] m/s^2 (specific force, body), quat[4] (w, x, y, z)
 - GROUND_TRUTH f64: sim_time, pos[3], quat[4] (w, x, y, z), linvel_world[3], angvel_body[3]
@@ -166,10 +167,12 @@ class JointStateMsg:
     applied_cmd_seq: int = 0
     applied_cmd_stamp_ns: int = 0
     applied_at_ns: int = 0
+    commanded_damping: bool = False  # the applied command has kp = 0 on every joint
     _FIXED: ClassVar[struct.Struct] = struct.Struct("<BB2xIQQ")
 
     def payload(self) -> bytes:
-        return self._FIXED.pack(len(self.q), int(self.damping), self.applied_cmd_seq & 0xFFFFFFFF,
+        flags = int(self.damping) | (int(self.commanded_damping) << 1)
+        return self._FIXED.pack(len(self.q), flags, self.applied_cmd_seq & 0xFFFFFFFF,
                                 self.applied_cmd_stamp_ns, self.applied_at_ns) + \
             np.concatenate([self.q, self.qd, self.tau]).astype("<f4").tobytes()
 
@@ -181,13 +184,13 @@ class JointStateMsg:
         count, flags, seq, cstamp, applied = cls._FIXED.unpack_from(mv)
         if count != n:
             raise WireError("joint_count", f"{count} != {n}")
-        if flags & ~0x01:
+        if flags & ~0x03:
             raise WireError("bad_flags", hex(flags))
         a = _floats(mv, cls._FIXED.size, 3 * n).reshape(3, n)
         _check(a[0], MAX_ABS_Q, "q")
         _check(a[1], MAX_ABS_QD, "qd")
         _check(a[2], MAX_ABS_TAU, "tau")
-        return cls(a[0], a[1], a[2], bool(flags & 1), seq, cstamp, applied)
+        return cls(a[0], a[1], a[2], bool(flags & 1), seq, cstamp, applied, bool(flags & 2))
 
 
 @dataclass

@@ -375,7 +375,7 @@ class Run:
             return {"state": st.mode, "reason": st.reason, "pose": list(st.pose), "goal_distance_m": st.goal_distance,
                     "tick_p99_ms": float(np.percentile(late, 99)) if len(late) else None, "ticks": st.ticks,
                     "overruns": loop.stats.overruns, "faults": st.faults[-5:], "fell": st.fell,
-                    "latched": loop.latched}
+                    "latched": loop.latched, "input_age_max_ms": loop.stats.recent_input_age_max_ms()}
 
         tls = teleop_tls(self.cfg.teleop)
         verifier = RequestVerifier(tls.ca) if tls is not None else None

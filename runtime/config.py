@@ -114,7 +114,7 @@ class RuntimeConfig:
             w: InputWatchdog = getattr(self.watchdogs, f.name)
             allowed = WATCHDOG_ACTIONS.get(f.name, ("stop_walking", "damp"))
             if w.action not in allowed:
-                raise ValueError(f"watchdogs.{f.name}.action must be one of {allowed}, got {w.action!r}")
+                raise ValueError(f"watchdogs.{f.name}.action must be one of {list(allowed)}, got {w.action!r}")
         validate_teleop(self.teleop)
         self.io.validate()
 

@@ -399,7 +399,7 @@ class ControlLoop:
         cmd = self._send(cmd)
         t_send = time.perf_counter()
         s2c = None if js is None else (now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
-        self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c)
+        self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c, ages["joint_state"], ages["imu"])
         st = self.state
         st.mode, st.reason, st.ticks = sm.mode.value, sm.reason, st.ticks + 1
         if self.recorder is not None:

@@ -280,7 +280,8 @@ class TeleopServer:
         alive = self._answer is not None and self._answer.is_alive()
         with self._lock:
             return {"serving": self.serving and alive, "restarts": self._restarts, "last_error": self._last_error,
-                    "signed": self._verifier is not None}
+                    "signed": self._verifier is not None,
+                    "answered": sum(self._accepted.values()) + sum(self._rejected.values())}
 
     # --- requests ---------------------------------------------------------------------------
     def _serve(self) -> None:
@@ -376,7 +377,8 @@ class TeleopServer:
             return
         try:
             if req.op == "status":
-                self._reply(item, req.op, req.seq, None, "ok", {"status": wire.json_safe(self._status())})
+                status = wire.json_safe({**self._status(), "teleop": self.health()})
+                self._reply(item, req.op, req.seq, None, "ok", {"status": status})
                 return
             ok, reason = self._handle(req)
         except Exception as e:

@@ -8,14 +8,19 @@ _CAP = 1 << 20  # ~5.8 h at 50 Hz
 
 class TickStats:
     def __init__(self, capacity: int = _CAP):
-        self._a = np.full((capacity, 5), np.nan)  # lateness, observe, infer, send (s), sensor->command (ms)
+        # lateness, observe, infer, send (s), sensor->command, joint-state age, IMU age (ms); float32 halves
+        # the table's memory (29 MB) and keeps microseconds
+        self._a = np.full((capacity, 7), np.nan, dtype=np.float32)
         self.n = 0
         self.overruns = 0
         self.max_overrun_ms = 0.0
 
-    def tick(self, lateness: float, observe: float, infer: float, send: float, s2c_ms: float | None) -> None:
+    def tick(self, lateness: float, observe: float, infer: float, send: float, s2c_ms: float | None,
+             joint_age_ms: float | None = None, imu_age_ms: float | None = None) -> None:
         i = self.n % len(self._a)
-        self._a[i] = (lateness, observe, infer, send, np.nan if s2c_ms is None else s2c_ms)
+        nan = np.nan
+        self._a[i] = (lateness, observe, infer, send, nan if s2c_ms is None else s2c_ms,
+                      nan if joint_age_ms is None else joint_age_ms, nan if imu_age_ms is None else imu_age_ms)
         self.n += 1
 
     def overrun(self, lateness: float) -> None:
@@ -30,6 +35,14 @@ class TickStats:
     def lateness_ms(self, last: int | None = None) -> np.ndarray:
         return self._col(0, last) * 1e3
 
+    def recent_input_age_max_ms(self, last: int = 100) -> dict[str, float | None]:
+        """The oldest joint-state and IMU sample a tick used over the last ``last`` ticks (status)."""
+        out = {}
+        for name, j in (("joint_state", 5), ("imu", 6)):
+            col = self._col(j, last)
+            out[name] = round(float(col.max()), 3) if len(col) else None
+        return out
+
     def summary(self) -> dict:
         def pct(x: np.ndarray, scale: float = 1.0) -> dict:
             if len(x) == 0:
@@ -41,7 +54,8 @@ class TickStats:
             late["max"] = max(late["max"] or 0.0, round(self.max_overrun_ms, 4))
         return {"ticks": self.n, "overruns": self.overruns, "lateness_ms": late,
                 "observe_ms": pct(self._col(1), 1e3), "inference_ms": pct(self._col(2), 1e3),
-                "send_ms": pct(self._col(3), 1e3), "sensor_to_command_ms": pct(self._col(4))}
+                "send_ms": pct(self._col(3), 1e3), "sensor_to_command_ms": pct(self._col(4)),
+                "input_age_ms": {"joint_state": pct(self._col(5)), "imu": pct(self._col(6))}}
 
     def histogram_png(self, path: str) -> str:
         import matplotlib

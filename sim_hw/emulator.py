@@ -145,6 +145,7 @@ class HardwareEmulator:
         self._last_cmd_seq_received = 0
         self._applied_seq = 0
         self._applied_stamp = 0
+        self._applied_damps = True  # no command yet: the drives damp
         self._applied_at = 0
         self._actions: queue.Queue[tuple[Callable[[], Any], queue.Queue]] = queue.Queue()
         self._running = threading.Event()
@@ -290,6 +291,7 @@ class HardwareEmulator:
                 self.stats.counters["cmd_stale"] += 1  # a reordered command: drives apply what arrives
             self.sim.drives.accept(p.cmd, self.sim.time)
             self._applied_seq, self._applied_stamp, self._applied_at = p.seq, p.stamp_ns, time.monotonic_ns()
+            self._applied_damps = not bool(np.any(p.cmd.kp > 0))
             self.stats.counters["cmd_applied"] += 1
 
     # --- physics and sensors ----------------------------------------------------------------
@@ -309,7 +311,7 @@ class HardwareEmulator:
         if k % self._every["state"] == 0:
             s = self.sim.joint_state()
             self._emit("state", wire.JointStateMsg(s.q, s.qd, s.tau, s.damping, self._applied_seq,
-                                                   self._applied_stamp, self._applied_at), now)
+                                                   self._applied_stamp, self._applied_at, self._applied_damps), now)
         if k % self._every["imu"] == 0:
             i = self.sim.imu()
             self._emit("imu", wire.ImuMsg(i.gyro, i.acc, i.quat), now)

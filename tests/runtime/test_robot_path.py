@@ -40,7 +40,7 @@ def test_default_robot_config_refuses_naming_the_ethercat_joints(tmp_path):
     ({"can_channels": [{"name": "c", "interface": "udp_multicast", "channel": "x"}]}, "never udp_multicast"),
     ({"can_channels": []}, "non-empty list"),
     ({"can_channels": [{"name": "can0", "interface": "socketcan", "channel": "can0", "bitrate": "1M"}]}, "bit rate"),
-    ({"lidar_point_port": 0}, "UDP port"),
+    ({"lidar_point_port": 0}, r"io.lidar_point_port = 0 is outside \[1, 65535\]"),
     ({"gpu": True}, "unknown keys"),
 ])
 def test_bad_io_config_is_rejected_with_the_key(tmp_path, io, match):

@@ -1,6 +1,8 @@
 """Safety layer, state machine blending and the overrun policy, on the real classes."""
 from __future__ import annotations
 
+import json
+
 import time
 
 import numpy as np
@@ -73,10 +75,85 @@ def test_walk_needs_a_policy_and_damp_is_latched():
     assert sm.request("walk", 0.04, Z)[0] is False and sm.mode == Mode.DAMP
 
 
+def test_damp_is_latched_until_reset_and_reset_only_leaves_damp():
+    sm = StateMachine(RuntimeConfig(), policy_available=True)
+    assert sm.request("reset", 0.0, Z) == (False, "nothing to reset: the robot is in PASSIVE")
+    sm.request("damp", 0.0, Z, "e-stop")
+    for op in ("stand", "walk"):
+        ok, why = sm.request(op, 0.02, Z)
+        assert not ok and why.startswith("DAMP is latched (e-stop)") and sm.mode == Mode.DAMP
+    assert float(sm.command(0.04, Z, None).kp.max()) == 0.0
+    assert sm.request("reset", 0.06, Z)[0] and sm.mode == Mode.PASSIVE
+    assert sm.request("stand", 0.08, Z)[0] and sm.mode == Mode.STANDUP
+
+
+UNSAFE = [  # each of these used to be accepted, or ended in a traceback
+    ({"safety": {"damping_kd_scale": -1}}, r"safety.damping_kd_scale = -1 is outside \[0.5, 5\]"),
+    ({"safety": {"overrun_ms": -5}}, r"safety.overrun_ms = -5 is outside"),
+    ({"safety": {"overruns_to_damp": 1e12}}, r"safety.overruns_to_damp must be an integer"),
+    ({"safety": {"overruns_to_damp": 10**12}}, r"safety.overruns_to_damp = 1000000000000 is outside \[1, 50\]"),
+    ({"safety": {"max_target_rate_rad_s": float("inf")}}, r"safety.max_target_rate_rad_s must be finite"),
+    ({"can_rate_hz": -250}, r"can_rate_hz = -250 is outside"),
+    ({"safety": {"min_base_height_m": -100}}, r"safety.min_base_height_m = -100 is outside"),
+    ({"goal_tolerance_m": -1}, r"goal_tolerance_m = -1 is outside"),
+    ({"rt_priority": 1000}, r"rt_priority = 1000 is outside \[1, 99\]"),
+    ({"cpu_affinity": [-1, 99999]}, r"cpu_affinity = -1 is outside \[0, 1023\]"),
+    ({"cpu_affinity": []}, r"cpu_affinity must be null or a non-empty list"),
+    ({"watchdogs": {"joint_state": {"max_age_ms": 1e7, "action": "hold"}}}, r"watchdogs.joint_state.max_age_ms"),
+    ({"watchdogs": {"joint_state": {"max_age_ms": 50, "action": "hold"}}}, r"watchdogs.joint_state.action must be one of \['damp'\]"),
+    ({"watchdogs": {"imu": {"max_age_ms": 1e7, "action": "damp"}}}, r"watchdogs.imu.max_age_ms = 1e\+07 is outside \[1, 500\]"),
+    ({"watchdogs": {"odometry": {"max_age_ms": 100, "action": "hold"}}}, r"watchdogs.odometry.action"),
+    ({"rate_hz": "50"}, r"rate_hz must be a number, got str '50'"),
+    ({"safety": 5}, r"safety must be an object, got int 5"),
+    ({"torch_threads": -4}, r"torch_threads = -4 is outside \[1, 64\]"),
+    ({"torch_threads": 2.0}, r"torch_threads must be an integer"),
+    ({"teleop": {"endpoint": "tcp/0.0.0.0:7451"}}, r"plaintext tcp is for loopback only.*tls/HOST:PORT"),
+    ({"teleop": {"tls_ca": "/nonexistent/ca.pem"}}, r"tls_ca, tls_key and tls_cert go together"),
+    ({"teleop": {"common_names": {"admin": ["admin"]}}}, r"unknown roles \['admin'\]"),
+    ({"teleop": {"common_names": {"operator": ["observer-bob"]}}}, r"carries the role observer"),
+    ({"io": {"imu_baud": True}}, r"io.imu_baud must be an integer, got bool"),
+]
+
+
+@pytest.mark.parametrize("data, match", UNSAFE)
+def test_no_config_can_turn_a_safety_setting_off(data, match):
+    from runtime.config import config_from_dict
+
+    with pytest.raises(ValueError, match=match):
+        config_from_dict(data)
+
+
+def test_every_numeric_config_field_has_a_range():
+    from runtime.config import RANGES, numeric_paths
+
+    assert set(numeric_paths()) == set(RANGES), set(numeric_paths()) ^ set(RANGES)
+
+
+def test_a_bad_config_exits_2_naming_the_key_before_anything_opens(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from drivers.zenoh_link import free_port
+
+    port = free_port()
+    for bad, key in (({"safety": 5}, "safety must be an object"), ({"rate_hz": "50"}, "rate_hz must be a number"),
+                     ({"teleop": {"endpoint": f"tcp/127.0.0.1:{port}"}, "torch_threads": -4}, "torch_threads")):
+        p = tmp_path / "c.json"
+        p.write_text(json.dumps(bad))
+        proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--config", str(p), "--out", str(tmp_path / "r")],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and key in err and "Traceback" not in err, (proc.returncode, err)
+        with socket.socket() as s:  # the teleop port was never opened
+            s.bind(("127.0.0.1", port))
+    assert not (tmp_path / "r").exists()
+
+
 def test_config_validation_names_the_key(tmp_path):
     p = tmp_path / "c.json"
     p.write_text('{"watchdogs": {"imu": {"max_age_ms": 20, "action": "explode"}}}')
-    with pytest.raises(ValueError, match="watchdog imu"):
+    with pytest.raises(ValueError, match="watchdogs.imu.action"):
         load_config(p)
     p.write_text("[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):

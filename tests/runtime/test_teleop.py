@@ -224,7 +224,7 @@ def test_status_is_published_at_10_hz_and_answered_on_request(rig: Rig) -> None:
     assert 0.09 <= period_s <= 0.11 and 8 <= len(headers) <= 17, (period_s, len(headers))
     assert [h.seq for h in headers] == list(range(headers[0].seq, headers[0].seq + len(headers)))
     teleop = bodies[-1].pop("teleop")  # the server's own health rides along
-    assert teleop == {"serving": True, "restarts": 0, "last_error": None, "signed": False}
+    assert teleop == {"serving": True, "restarts": 0, "last_error": None, "signed": False, "answered": 0}
     assert bodies[-1] == {**STATUS, "battery": None}  # NaN goes out as null: strict JSON
     assert format_status(bodies[-1]) == STATUS_LINE
     rep = rig.ask({"op": "status", "client": "s", "seq": 9})

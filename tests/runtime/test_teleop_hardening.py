@@ -89,16 +89,22 @@ def test_an_oversized_request_is_refused_before_it_is_read(srv: Server) -> None:
     assert srv.ask(c, _estop(), role="estop")["accepted"]
 
 
-def test_the_session_cap_drops_a_megabyte_request_in_zenoh_and_the_server_answers_on() -> None:
+def test_with_the_session_cap_large_requests_are_dropped_or_refused_and_the_server_answers_on() -> None:
+    """zenoh's rx max_message_size drops a 70 kB request in zenoh's threads; a 1 MB one it delivered in
+    zenoh 1.10 (fragmented messages pass the cap), where the size check refuses it before it is read."""
     s = Server(max_message_size=65536)
     try:
         c = s.client()
-        big = _frame(b'{"op":"status","client":"t","seq":1,"pad":"' + b"x" * 1_200_000 + b'"}')
-        with pytest.raises(TimeoutError):  # dropped before it reached Python: no reply at all
-            s.ask_raw(c, big, timeout_s=1.5)
+        for size in (70_000, 1_200_000):
+            big = _frame(b'{"op":"status","client":"t","seq":1,"pad":"' + b"x" * size + b'"}')
+            try:
+                rep = s.ask_raw(c, big, timeout_s=1.5)
+                assert not rep["accepted"] and rep["reason"].startswith("too_large:"), rep["reason"][:80]
+            except TimeoutError:  # dropped before it reached Python
+                pass
         c2 = s.client()  # zenoh may close the offending link; a fresh client is served
         assert s.ask(c2, _estop(), role="estop")["accepted"]
-        assert s.server.counters()["rejected"].get("too_large", 0) == 0
+        assert s.server.counters()["accepted"] == {"estop": 1}
     finally:
         s.close()
 
