@@ -137,7 +137,7 @@ class Run:
 
     async def main(self) -> int:
         from runtime.policy_runner import PolicyRunner
-        from runtime.recorder import FlightRecorder
+        from runtime.recorder import FlightRecorder, recover_torn
         from runtime.systemd import SdNotifier, WatchdogPinger
 
         args = self.args
@@ -158,7 +158,10 @@ class Run:
             self.close_io(parts)
             raise SystemExit(f"guidewalk-run: a driver did not start: {e}") from None
         args.out.mkdir(parents=True, exist_ok=True)
+        recovered = recover_torn(args.out / "flight.mcap")  # a killed run's recording, before it is overwritten
         self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
+        if recovered is not None:
+            self.event("recording_recovered", {"path": str(recovered)})
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
         loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
@@ -677,10 +680,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"guidewalk-run: {e}", file=sys.stderr)
         return 2
     if args.print_service:
-        from runtime.systemd import render_unit
+        from runtime.systemd import SERVICE_USER, render_unit
 
-        print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config /etc/guidewalk/runtime.json",
-                          user=None, fifo_priority=80, cpu_affinity="2-3"))
+        # the control thread asks for its own SCHED_FIFO priority (rt_priority) with the unit's CAP_SYS_NICE:
+        # a process-wide FIFO would put every thread (zenoh, recorder, teleop) at the control loop's priority
+        config = args.config.resolve() if args.config else Path("/etc/guidewalk/runtime.json")
+        affinity = " ".join(map(str, cfg.cpu_affinity)) if cfg.cpu_affinity else None
+        print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config {config} --out %S/guidewalk/run --no-status",
+                          user=SERVICE_USER, fifo_priority=None, cpu_affinity=affinity))
         return 0
     try:
         return asyncio.run(Run(args, cfg).main())

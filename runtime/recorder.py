@@ -7,8 +7,12 @@ The control loop pays only for a snapshot of its fields (numpy arrays -> lists, 
 null, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
 ``max_array_len`` items -> a size stub; each counted). JSON encoding, compression and disk I/O run on
 a background writer thread fed by a bounded queue: when it is full the tick is dropped and counted,
-so a slow disk never blocks the loop. Chunks are small (64 KiB) and the file is flushed every
-second, so a watchdog SIGABRT loses only the open chunk plus about a second of the main file.
+so a slow disk never blocks the loop. Chunks are small (16 KiB, a quarter of a second of ticks) and
+the file is flushed twice a second, so a SIGKILL loses well under a second.
+
+A killed process leaves no summary or footer, and the ``mcap`` library's standard reader then reads
+nothing. ``recover_torn`` streams what a torn file holds into a finished one; ``guidewalk-run`` runs
+it on the run folder's ``flight.mcap`` before it starts a new recording there.
 """
 from __future__ import annotations
 
@@ -24,6 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 TICK_SCHEMA = {
@@ -52,8 +60,8 @@ EVENT_SCHEMA = {
     "additionalProperties": True,
 }
 _MAX_DEPTH = 8
-_CHUNK_BYTES = 64 * 1024
-_FLUSH_S = 1.0
+_CHUNK_BYTES = 16 * 1024
+_FLUSH_S = 0.5
 _STOP = object()
 
 
@@ -241,3 +249,54 @@ def _add(writer: Writer, channels: dict[str, int], item: tuple) -> None:
     channel, log_ns, snap = item
     data = json.dumps(snap, separators=(",", ":"), allow_nan=False).encode()
     writer.add_message(channels[channel], log_time=log_ns, data=data, publish_time=log_ns)
+
+
+def is_finished(path: str | Path) -> bool:
+    """True when the standard (seeking) reader finds the file's summary: it was closed properly."""
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary() is not None
+    except (McapError, OSError, ValueError, EOFError, struct_error()):
+        return False
+
+
+def struct_error() -> type:
+    import struct
+
+    return struct.error
+
+
+def recover_torn(path: str | Path) -> Path | None:
+    """Rewrite a torn MCAP (no footer: the writer was killed) as ``<stem>-recovered-<time>.mcap``, every
+    whole record it holds, and remove the torn file; None when ``path`` is absent or already finished.
+
+    Hand-written because the ``mcap`` package has no recovery (the Go CLI's ``mcap recover`` does this).
+    """
+    path = Path(path)
+    if not path.exists() or is_finished(path):
+        return None
+    stamp = datetime.datetime.fromtimestamp(path.stat().st_mtime).strftime("%Y%m%d-%H%M%S")
+    out = path.with_name(f"{path.stem}-recovered-{stamp}.mcap")
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    n = 0
+    with open(path, "rb") as src, open(out, "wb") as dst:
+        writer = Writer(dst, chunk_size=_CHUNK_BYTES)
+        writer.start(profile="", library="guidewalk-kuavo (recovered)")
+        try:
+            for record in StreamReader(src, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                                  schemas.get(record.schema_id, 0), record.metadata)
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], record.log_time, record.data,
+                                       record.publish_time, record.sequence)
+                    n += 1
+        except (McapError, EOFError, ValueError, struct_error()):
+            pass  # the torn tail: everything before it is kept
+        writer.add_metadata("recovered", {"from": path.name, "messages": str(n)})
+        writer.finish()
+    path.unlink()
+    return out

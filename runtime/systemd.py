@@ -116,7 +116,7 @@ def render_unit(exec_start: str, user: str | None = None, fifo_priority: int | N
                 cpu_affinity: str | None = None, watchdog_s: float = 2.0, working_dir: str | None = None,
                 environment: dict[str, str] | None = None, description: str = "GuideWalk-Kuavo runtime",
                 restart_s: float = 1.0, stop_timeout_s: float = 10.0,
-                start_limit_interval_s: float = 60.0, start_limit_burst: int = 5) -> str:
+                start_limit_interval_s: float = 60.0, start_limit_burst: int = 5, hardened: bool = True) -> str:
     """Text of a ``.service`` unit for the runtime.
 
     ``exec_start`` is copied verbatim (systemd expands ``%`` specifiers in it; write ``%%`` for a
@@ -162,8 +162,31 @@ def render_unit(exec_start: str, user: str | None = None, fifo_priority: int | N
     if cpu_affinity is not None:
         unit.append(f"CPUAffinity={cpu_affinity}")
     unit += [f"Environment={_env_quote(k, v)}" for k, v in env.items()]
+    if hardened:
+        unit += HARDENING + ([] if working_dir is not None else ["WorkingDirectory=%S/guidewalk"])
     unit += ["", "[Install]", "WantedBy=multi-user.target", ""]
     return "\n".join(unit)
+
+
+# The sandbox of the robot's unit: a dedicated user with the two capabilities real-time control needs
+# (SCHED_FIFO: CAP_SYS_NICE; locked memory: CAP_IPC_LOCK) and nothing else, the devices it drives
+# (serial IMU, USB camera), CAN and IP sockets, a private state folder for runs and the e-stop latch.
+# Not used: MemoryDenyWriteExecute (TorchScript's fuser may emit code), PrivateDevices (the IMU and the
+# camera are devices), PrivateNetwork and IPAddressDeny (zenoh, the LiDAR), RestrictRealtime (FIFO).
+SERVICE_USER = "guidewalk"
+HARDENING = [
+    f"Group={SERVICE_USER}", "SupplementaryGroups=dialout video plugdev",
+    "AmbientCapabilities=CAP_SYS_NICE CAP_IPC_LOCK", "CapabilityBoundingSet=CAP_SYS_NICE CAP_IPC_LOCK",
+    "NoNewPrivileges=yes", "StateDirectory=guidewalk", "StateDirectoryMode=0700",
+    "UMask=0077", "ProtectSystem=strict", "ProtectHome=yes", "PrivateTmp=yes", "PrivateUsers=no",
+    "ProtectKernelTunables=yes", "ProtectKernelModules=yes", "ProtectKernelLogs=yes", "ProtectControlGroups=yes",
+    "ProtectClock=yes", "ProtectHostname=yes", "ProtectProc=invisible", "RestrictNamespaces=yes",
+    "RestrictSUIDSGID=yes", "LockPersonality=yes", "RemoveIPC=yes", "KeyringMode=private",
+    "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_CAN AF_NETLINK",
+    "DevicePolicy=closed", "DeviceAllow=char-ttyUSB rw", "DeviceAllow=char-usb_device rw", "DeviceAllow=char-video4linux rw",
+    "SystemCallArchitectures=native", "SystemCallFilter=@system-service", "SystemCallFilter=~@privileged @obsolete",
+    "SystemCallFilter=sched_setscheduler sched_setaffinity mlockall", "SystemCallErrorNumber=EPERM",
+]
 
 
 def _ms(seconds: float) -> str:

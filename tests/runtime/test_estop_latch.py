@@ -89,3 +89,27 @@ def test_an_estop_latches_until_reset_and_survives_a_restart(tmp_path) -> None:
     boot = next(e for e in events if e["kind"] == "request" and e["op"] == "stand")
     assert not boot["accepted"] and "latched" in boot["reason"]
     assert again.returncode == 1
+
+
+def test_a_dead_emulator_ends_the_run_at_once_non_zero_naming_it(tmp_path) -> None:
+    import os
+    import signal
+
+    teleop = loopback_endpoint(free_port())
+    run = _start(tmp_path / "run", 60.0, teleop)
+    try:
+        with open_session(connect=[teleop]) as op:
+            _wait(op, lambda s: s["state"] == "STAND", 60, "STAND")
+        children = subprocess.run(["pgrep", "-P", str(run.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) == 1, children
+        os.kill(int(children[0]), signal.SIGKILL)
+        t0 = time.monotonic()
+        _, err = run.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 1 and "the emulator exited with code -9" in err, (run.returncode, err[-800:])
+    assert "Traceback" not in err and elapsed < 8.0, (elapsed, err[-800:])
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["stop_reason"] == "the emulator exited with code -9"

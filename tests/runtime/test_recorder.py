@@ -159,3 +159,43 @@ def test_record_tick_is_cheap(tmp_path: Path) -> None:
     median_us = float(np.median(costs)) * 1e6
     print(f"record_tick median {median_us:.1f} us, p99 {np.percentile(costs, 99) * 1e6:.1f} us")
     assert median_us < 300.0  # target < 100 us; generous for 2 shared cores
+
+
+def test_a_sigkilled_runtime_leaves_a_recording_the_standard_reader_reads_after_recovery(tmp_path):
+    """SIGKILL ``guidewalk-run`` mid-run: the torn flight.mcap is unreadable to the standard reader; the next
+    start in the same run folder recovers it, and it holds the ticks up to within a second of the kill."""
+    import signal
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    from drivers.zenoh_link import free_port, loopback_endpoint
+    from runtime.recorder import is_finished
+
+    out = tmp_path / "run"
+
+    def start(duration: float) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "desktop", "--stand-only",
+                                 "--duration", str(duration), "--no-status", "--out", str(out),
+                                 "--teleop-endpoint", loopback_endpoint(free_port())],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    run = start(60)
+    flight = out / "flight.mcap"
+    deadline = time.monotonic() + 60
+    while not (flight.exists() and flight.stat().st_size > 100_000):  # a few seconds of ticks
+        assert time.monotonic() < deadline and run.poll() is None, "the run did not record"
+        time.sleep(0.2)
+    run.send_signal(signal.SIGKILL)
+    t_kill = time.time()
+    run.wait(timeout=10)
+    assert not is_finished(flight)
+    again = start(0.5)
+    again.wait(timeout=120)
+    recovered = sorted(out.glob("flight-recovered-*.mcap"))
+    assert len(recovered) == 1 and is_finished(recovered[0]) and is_finished(flight)
+    with open(recovered[0], "rb") as f:
+        msgs = [m for _, _, m in make_reader(f).iter_messages(topics=["tick"])]
+    assert len(msgs) > 50
+    assert t_kill - msgs[-1].log_time * 1e-9 < 1.2, t_kill - msgs[-1].log_time * 1e-9

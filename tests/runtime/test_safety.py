@@ -101,7 +101,7 @@ UNSAFE = [  # each of these used to be accepted, or ended in a traceback
     ({"cpu_affinity": []}, r"cpu_affinity must be null or a non-empty list"),
     ({"watchdogs": {"joint_state": {"max_age_ms": 1e7, "action": "hold"}}}, r"watchdogs.joint_state.max_age_ms"),
     ({"watchdogs": {"joint_state": {"max_age_ms": 50, "action": "hold"}}}, r"watchdogs.joint_state.action must be one of \['damp'\]"),
-    ({"watchdogs": {"imu": {"max_age_ms": 1e7, "action": "damp"}}}, r"watchdogs.imu.max_age_ms = 1e\+07 is outside \[1, 500\]"),
+    ({"watchdogs": {"imu": {"max_age_ms": 1e7, "action": "damp"}}}, r"watchdogs.imu.max_age_ms = 10000000.0 is outside \[1, 500\]"),
     ({"watchdogs": {"odometry": {"max_age_ms": 100, "action": "hold"}}}, r"watchdogs.odometry.action"),
     ({"rate_hz": "50"}, r"rate_hz must be a number, got str '50'"),
     ({"safety": 5}, r"safety must be an object, got int 5"),

@@ -194,3 +194,30 @@ def test_request_realtime_never_raises() -> None:
     bad = _in_thread(500, [1 << 20])
     _well_formed(bad)
     assert not bad["rt_granted"] and not bad["affinity_granted"] and len(bad["errors"]) == 2
+
+
+def test_the_printed_unit_is_sandboxed_scores_medium_or_better_and_takes_the_config(tmp_path: Path) -> None:
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze not installed")
+    cfg = tmp_path / "runtime.json"
+    cfg.write_text('{"rt_priority": 80, "cpu_affinity": [2, 3]}')
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(cfg), "--print-service"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    for line in ("User=guidewalk", "CPUAffinity=2 3", "AmbientCapabilities=CAP_SYS_NICE CAP_IPC_LOCK",
+                 "CapabilityBoundingSet=CAP_SYS_NICE CAP_IPC_LOCK", "NoNewPrivileges=yes", "ProtectSystem=strict",
+                 "StateDirectory=guidewalk"):
+        assert line in lines, line
+    assert not any(line.startswith("CPUSchedulingPolicy") for line in lines)  # FIFO is the control thread's alone
+    assert f"--config {cfg.resolve()}" in proc.stdout
+    unit = tmp_path / "guidewalk.service"
+    unit.write_text(proc.stdout)
+    r = subprocess.run([analyze, "security", "--offline=true", "--no-pager", str(unit)], capture_output=True,
+                       text=True, timeout=60)
+    import re
+
+    m = re.search(r"Overall exposure level for guidewalk.service: ([0-9.]+)", r.stdout + r.stderr)
+    assert m, r.stdout[-500:] + r.stderr[-500:]
+    assert float(m.group(1)) <= 5.0, r.stdout
