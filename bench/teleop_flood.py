@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -26,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers import wire  # noqa: E402
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request  # noqa: E402
+from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request, wait_for_queryable  # noqa: E402
 from runtime.roles import role_key  # noqa: E402
 from runtime.teleop_cli import query  # noqa: E402
 
@@ -81,14 +82,17 @@ class DampWatch:
             self._armed_at = None
 
 
-def _burst(clients, kind: str, count: int, done: threading.Event) -> dict:
-    """Fire ``count`` requests spread over the clients without waiting for replies."""
+def _burst(endpoint: str, kind: str, count: int, sessions: int) -> dict:
+    """Fire ``count`` requests from ``sessions`` zenoh sessions without waiting for replies (the attacker)."""
     key = role_key(PREFIX, "operator")
     if kind == "mb":
         payload = wire.encode_frame(wire.MsgType.TELEOP_REQ, 1, 0,
                                     b'{"op":"status","client":"big","seq":1,"pad":"' + b"x" * 1_000_000 + b'"}')
     else:
         payload = wire.encode(wire.JsonMsg(wire.MsgType.TELEOP_REQ, {"op": "status", "client": "flood", "seq": 1}), 1)
+    clients = [open_session(connect=[endpoint]) for _ in range(sessions)]
+    for c in clients:
+        wait_for_queryable(c, key, 10.0)
     replies = {"n": 0}
     lock = threading.Lock()
 
@@ -101,11 +105,9 @@ def _burst(clients, kind: str, count: int, done: threading.Event) -> dict:
             c.get(key, payload=payload, timeout=1.0, handler=on_reply)
 
     per = count // len(clients)
-    if per == 0:
-        time.sleep(0.5)
-        done.set()
-        return {"sent": 0, "send_s": 0.0, "replies": 0}
     threads = [threading.Thread(target=fire, args=(c, per)) for c in clients]
+    print("ready", flush=True)
+    sys.stdin.readline()  # go
     t0 = time.monotonic()
     for t in threads:
         t.start()
@@ -113,11 +115,42 @@ def _burst(clients, kind: str, count: int, done: threading.Event) -> dict:
         t.join()
     sent_s = time.monotonic() - t0
     time.sleep(1.0)  # replies still coming in
-    done.set()
-    return {"sent": per * len(clients), "send_s": sent_s, "replies": replies["n"]}
+    for c in clients:
+        c.close()
+    return {"sent": per * len(clients), "send_s": sent_s, "replies": replies["n"], "t0": t0}
+
+
+class Attacker:
+    """The flood from its own process at nice 19: on the robot an attacker's CPU is not the robot's, and in
+    one process its GIL would also delay this bench's own e-stop send."""
+
+    def __init__(self, endpoint: str, kind: str, count: int, sessions: int):
+        self.proc = subprocess.Popen([sys.executable, __file__, "--attacker", endpoint, kind, str(count), str(sessions)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout.readline().strip() == "ready"
+
+    def go(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+
+    def result(self) -> dict:
+        out, _ = self.proc.communicate(timeout=120)
+        return json.loads(out.strip().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--attacker"]:
+        os.nice(19)
+        endpoint, kind, count, sessions = argv[1], argv[2], int(argv[3]), int(argv[4])
+        print(json.dumps(_burst(endpoint, kind, count, sessions)), flush=True)
+        return 0
+    out = run(argv)
+    return 0 if out["ok"] else 1
+
+
+def run(argv: list[str] | None = None) -> dict:
+    """The whole bench; returns its figures (``ok``: every e-stop honoured and no stale-input fault)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rounds", type=int, default=10, help="e-stops under flood (default %(default)s)")
     p.add_argument("--requests", type=int, default=2000, help="requests per burst (default %(default)s)")
@@ -150,7 +183,6 @@ def main(argv: list[str] | None = None) -> int:
                                 "--duration", "3600", "--out", str(tmp / "run")], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
         operator = open_session(connect=[teleop_ep])
-        clients = [open_session(connect=[teleop_ep]) for _ in range(args.sessions)]
         watch = DampWatch(emu_session, keys)
         _wait_state(operator, "STAND", 60)
         time.sleep(1.5)  # the runtime lets the harness go 0.5 s after its first STAND: hang it back after that
@@ -161,17 +193,16 @@ def main(argv: list[str] | None = None) -> int:
             request(emu_session, keys.sim_control, {"op": "engage_harness"}, timeout_s=5.0)
             time.sleep(0.5)
             before = _status(operator)
-            done = threading.Event()
-            result: dict = {}
             count = {"requests": args.requests, "mb": 20, "quiet": 0}[kind]
-            burst = threading.Thread(target=lambda: result.update(_burst(clients, kind, count, done)))
-            burst.start()
-            time.sleep(0.03 if kind == "requests" else 0.2)  # mid-burst
+            attacker = Attacker(teleop_ep, kind, count, args.sessions) if count else None
+            if attacker is not None:
+                attacker.go()
+                time.sleep(0.3 if kind == "requests" else 0.1)  # mid-burst
             watch.arm()
             t_send = time.monotonic()
             rep = _teleop(operator, "estop", {"op": "estop", "client": "pendant", "seq": i})
             t_reply = time.monotonic()
-            burst.join()
+            result = attacker.result() if attacker is not None else {"sent": 0, "send_s": 0.0, "replies": 0}
             after = _status(operator)  # its input ages: the last 2 s, burst included
             answered = after["teleop"]["answered"] - before["teleop"]["answered"]
             latency = None if watch.t_damp is None else (watch.t_damp - t_send) * 1e3
@@ -193,8 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.3)
             _wait_state(operator, "PASSIVE", 5)
             _teleop(operator, "operator", {"op": "stand", "client": "bench2", "seq": i})
-        for c in clients + [operator]:
-            c.close()
+        operator.close()
     finally:
         if run is not None and run.poll() is None:
             run.send_signal(2)
@@ -247,8 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         fig.tight_layout()
         fig.savefig(args.out / "flood.png", dpi=110)
         plt.close(fig)
-    ok = len(lat) == len(flooded) and not stale
-    return 0 if ok else 1
+    out["ok"] = len(lat) == len(flooded) and not stale
+    return out
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ log = logging.getLogger("guidewalk")
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policy" / "weights" / "student.pt"
 _SUPERVISOR_PERIOD_S = 0.1
+GIL_SWITCH_INTERVAL_S = 0.001
 # stop reasons that are faults: the run exits 1 (0 for goal reached, --duration, SIGINT/SIGTERM)
 FAULT_STOPS = ("fall", "damped", "the emulator", "emulator:", "control loop", "lockstep")
 
@@ -689,6 +690,10 @@ def main(argv: list[str] | None = None) -> int:
         print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config {config} --out %S/guidewalk/run --no-status",
                           user=SERVICE_USER, fifo_priority=None, cpu_affinity=affinity))
         return 0
+    # a thread that wants the GIL waits up to the switch interval for a busy holder: 5 ms by default, a
+    # quarter of a tick; 1 ms bounds what the teleop, recorder and subscriber threads cost the control
+    # thread and what an e-stop waits behind them
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         return asyncio.run(Run(args, cfg).main())
     except SystemExit as e:
