@@ -29,6 +29,7 @@ class TeacherCheckpoint:
     gain_blend: float
     iteration: int
     residual_reference: bool
+    arms_active: bool = False  # trained with the arms driven (else held at nominal, their outputs unused)
 
     @classmethod
     def read(cls, path: str | Path) -> "TeacherCheckpoint":
@@ -40,7 +41,7 @@ class TeacherCheckpoint:
         if "preset" not in infos:
             raise ValueError(f"{path} is not a locomotion-teacher checkpoint (no preset in its infos)")
         return cls(path, infos["preset"], float(infos.get("gain_blend", 1.0)), int(ckpt.get("iter", 0)),
-                   bool(infos.get("residual_reference", False)))
+                   bool(infos.get("residual_reference", False)), bool(infos.get("arms_active", False)))
 
     def gains(self) -> tuple[np.ndarray, np.ndarray]:
         """The nominal joint PD gains at this checkpoint's gain blend (all 28 joints)."""

@@ -72,6 +72,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         cfg = replace(cfg, num_envs=episodes, episode_s=episode_s, max_init_level=0, type_weights=None,
                       terrain=replace(cfg.terrain, types=(kind,), tile_length=2 * cfg.terrain.tile_length),
                       residual_reference=ckpt.residual_reference, gain_blend_start=ckpt.gain_blend,
+                      arms_active=ckpt.arms_active,
                       dr=replace(cfg.dr, push_interval_s=1e9, variants=1 if robot == "nominal" else cfg.dr.variants))
         vx_hi, wz_hi = vx_max or cfg.commands.vx[1], wz_max or cfg.commands.wz[1]
         if not (0.2 < vx_hi <= cfg.commands.vx[1] and 0 < wz_hi <= cfg.commands.wz[1]):

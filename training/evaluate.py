@@ -97,10 +97,11 @@ def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, s
     rows = EVAL_OBSTACLE_LAYOUTS if scene in NAV_SCENES and not same_start else 1
     cfg = NavConfig(spawn_yaw=spawn_yaw, halt_fraction=0.0)  # the paper's metrics: every goal stays put
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
+    arms = subject.teacher.arms_active if subject.teacher else cfg.env.arms_active
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
                       terrain=TerrainConfig(types=(scene,) * rows, levels=EVAL_LEVELS,
                                             obstacle_seed=EVAL_OBSTACLE_SEED + seed),
-                      residual_reference=residual,
+                      residual_reference=residual, arms_active=arms,
                       physics=physics, dr=replace(cfg.env.dr, push_interval_s=1e9, variants=1))
     env = KuavoNavEnv(cfg)
     if subject.teacher is not None:

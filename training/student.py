@@ -84,7 +84,7 @@ def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: 
     cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels)
     cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
-                      terrain=TerrainConfig(types=types, levels=p["levels"]))
+                      arms_active=teacher.arms_active, terrain=TerrainConfig(types=types, levels=p["levels"]))
     return cfg
 
 

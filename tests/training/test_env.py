@@ -318,3 +318,65 @@ def test_heading_hold_steers_a_walking_robot_back_to_its_drawn_heading_and_leave
     with pytest.raises(ValueError, match="heading_gain"):
         KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1,
                                commands=CommandConfig(heading_gain=-1.0)))
+
+
+def test_the_gain_curriculum_on_flat_counts_only_flat_robots_falls():
+    """Robots on the terrain tiles fall about half the time by the terrain curriculum's design; counted,
+    they hold the blend short of the policy gains for good."""
+    e = KuavoLocoEnv(EnvConfig(num_envs=4, episode_s=1.0, terrain=TerrainConfig(types=("flat", "stairs_up"), levels=1),
+                               nthread=1, gain_blend_window=4, gain_blend_terrain="flat", gain_blend_start=0.5))
+    try:
+        ids = np.arange(4)
+        e.tile_type[:] = [0, 0, 1, 1]  # two on flat, two on stairs
+        e._terminated = np.array([False, False, True, True])  # only the stairs robots fell
+        e._update_curriculum(ids)
+        assert e.gain_blend == pytest.approx(0.5)  # 2 of a 4-episode window
+        e._update_curriculum(ids)
+        assert e.gain_blend == pytest.approx(0.45)  # 4 flat episodes, none fell: one step towards the policy gains
+        e._terminated = np.array([True, False, False, False])
+        e._update_curriculum(ids)
+        e._update_curriculum(ids)
+        assert e.gain_blend == pytest.approx(0.45)  # a flat fall in four: 25 % > 15 %, no step
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="gain_blend_terrain"):
+        KuavoLocoEnv(EnvConfig(num_envs=2, terrain=TerrainConfig(levels=1), nthread=1, gain_blend_terrain="stairs"))
+
+
+def test_arms_follow_the_reference_swing_when_active_and_held_arm_teachers_are_handed_them(tmp_path):
+    import math
+
+    from training.env import ARMS
+    from training.teacher import activate_arms, train_teacher
+
+    e = KuavoLocoEnv(EnvConfig(num_envs=2, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1,
+                               residual_reference=True, arms_active=True))
+    try:
+        e.commands[:, 0] = 0.8
+        e.phase[:] = [0.1, 0.6]
+        ref = e.ref.joint_targets(e.phase, e.commands[:, 0], e.commands[:, 1])
+        np.testing.assert_allclose(e.action_origin()[:, ARMS], ref[:, ARMS])
+        assert np.ptp(e.action_origin()[:, ARMS], axis=0).max() > 0.05  # the shoulders swing opposite ways
+    finally:
+        e.close()
+    ckpt = train_teacher("smoke", tmp_path / "t", iterations=1, nthread=1)
+    from rsl_rl.runners import OnPolicyRunner
+
+    from training.teacher import env_config, train_config
+
+    env = KuavoLocoEnv(env_config("smoke", nthread=1))
+    try:
+        runner = OnPolicyRunner(env, train_config("smoke"), log_dir=None, device="cpu")
+        runner.load(str(ckpt))
+        with torch.no_grad():
+            runner.alg.actor.distribution.log_std_param[ARMS] = 20.0  # what PPO's entropy bonus does to unused outputs
+        activate_arms(runner)
+        std = runner.alg.actor.distribution.log_std_param.exp()
+        assert torch.allclose(std[ARMS], torch.full((14,), 0.2)) and std[:12].max() < 1.0
+        with torch.no_grad():
+            out = runner.alg.actor(env.get_observations())
+        assert float(out[:, ARMS].abs().max()) == 0.0
+        assert float(runner.alg.actor.obs_normalizer._std.min()) > 1e-6
+    finally:
+        env.close()
+    assert not math.isnan(float(std.sum()))
