@@ -51,6 +51,16 @@ class TlsFiles:
                 "connect_private_key": key, "connect_certificate": cert}
 
 
+def tls_files(ca: str | Path | None, key: str | Path | None, cert: str | Path | None) -> TlsFiles | None:
+    """``TlsFiles`` from three optional paths (all three or none: ValueError otherwise)."""
+    given = [v is not None and str(v) != "" for v in (ca, key, cert)]
+    if not any(given):
+        return None
+    if not all(given):
+        raise ValueError("the TLS CA, key and certificate go together (all three or none)")
+    return TlsFiles(Path(ca), Path(key), Path(cert))
+
+
 def is_loopback_host(host: str) -> bool:
     if host == "localhost":
         return True

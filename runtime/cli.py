@@ -41,7 +41,10 @@ FAULT_STOPS = ("fall", "damped", "the emulator", "emulator:", "control loop", "l
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="guidewalk-run", description=__doc__)
     p.add_argument("--sim", action="store_true", help="hardware-in-the-loop against guidewalk-sim-hw")
-    p.add_argument("--connect", metavar="ENDPOINT", help="use a running emulator (tcp/127.0.0.1:PORT) instead of a child")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="use a running emulator (tcp/127.0.0.1:PORT, or tls/HOST:PORT with --tls-*) instead of a child")
+    for name, what in (("ca", "CA certificate"), ("key", "private key"), ("cert", "certificate")):
+        p.add_argument(f"--tls-{name}", type=Path, default=None, help=f"mutual TLS {what} for --connect tls/HOST:PORT")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
     p.add_argument("--scene", default="course", choices=SCENE_NAMES, help="emulator scene (--sim)")
     p.add_argument("--scene-params", default=None, metavar="JSON",
@@ -269,7 +272,10 @@ class Run:
             extra += ["--lidar-ports", *map(str, self.perception.ports), "--depth"]
         if args.scene_params:
             extra += ["--scene-params", args.scene_params]
-        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra)
+        from drivers.zenoh_link import tls_files
+
+        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra,
+                              tls=tls_files(args.tls_ca, args.tls_key, args.tls_cert))
         self.link = link
         bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
         gt = ZenohGroundTruthPose(link.session, link.keys)
@@ -674,6 +680,13 @@ def main(argv: list[str] | None = None) -> int:
         parse_scene_params(args.scene, args.seed, args.scene_params)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
+        if args.connect is not None:
+            from drivers.zenoh_link import tls_files, validate_endpoint
+
+            tls = tls_files(args.tls_ca, args.tls_key, args.tls_cert)
+            validate_endpoint(args.connect, tls)
+            if tls is not None:
+                tls.validate()
         if args.teleop_endpoint is not None:
             cfg.teleop.endpoint = args.teleop_endpoint
             cfg.validate()

@@ -32,7 +32,16 @@ class RobotIOConfig:
     perception: str = "process"  # "process" | "inline"
     depth: str = "orbbec"  # "orbbec" | "zenoh" (stand-in)
     zenoh_endpoint: str = "tcp/127.0.0.1:7450"  # the stand-ins' link (an emulator or a bench bridge)
+    zenoh_tls_ca: str | None = None  # mutual TLS for a zenoh_endpoint off loopback (tls/HOST:PORT)
+    zenoh_tls_key: str | None = None
+    zenoh_tls_cert: str | None = None
     prefix: str = "guidewalk"
+
+    @property
+    def zenoh_tls(self):
+        from drivers.zenoh_link import tls_files
+
+        return tls_files(self.zenoh_tls_ca, self.zenoh_tls_key, self.zenoh_tls_cert)
 
     def validate(self) -> None:
         for key, value, allowed in (("ethercat", self.ethercat, ("none", "zenoh")), ("imu", self.imu, ("xsens", "zenoh")),
@@ -57,6 +66,15 @@ class RobotIOConfig:
         for key in ("lidar_point_port", "lidar_imu_port"):
             if not 1 <= getattr(self, key) <= 65535:
                 raise ValueError(f"io.{key} must be a UDP port in [1, 65535]")
+        from drivers.zenoh_link import validate_endpoint
+
+        try:
+            tls = self.zenoh_tls
+            validate_endpoint(self.zenoh_endpoint, tls)
+            if tls is not None:
+                tls.validate()
+        except ValueError as e:
+            raise ValueError(f"io.zenoh_endpoint: {e}") from None
 
     def undrivable(self, robot: RobotDescription = ROBOT) -> list[str]:
         """Joints no configured backend can drive (empty when every joint has one)."""
@@ -101,7 +119,7 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
     keys, closers, parts = Keys(cfg.prefix), [], []
     session = None
     if "zenoh" in (cfg.ethercat, cfg.imu, cfg.depth):
-        session = open_session(connect=[cfg.zenoh_endpoint])
+        session = open_session(connect=[cfg.zenoh_endpoint], tls=cfg.zenoh_tls)
         closers.append(session.close)
     channels = tuple(_can_channel(ch) for ch in cfg.can_channels)
     can_bus = CanJointBus(CanBusConfig(channels=channels, rate_hz=can_rate_hz))

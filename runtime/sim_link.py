@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
+from drivers.zenoh_link import Keys, TlsFiles, free_port, loopback_endpoint, open_session, request
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,8 @@ class SimLink:
 
 
 def start_emulator(scene: str, seed: int, latency_ms: float, prefix: str, connect: str | None = None,
-                   harness: bool = True, wait_s: float = 30.0, extra_args: list[str] | None = None) -> SimLink:
+                   harness: bool = True, wait_s: float = 30.0, extra_args: list[str] | None = None,
+                   tls: TlsFiles | None = None) -> SimLink:
     """Spawn ``guidewalk-sim-hw`` as a child on a free loopback port (or connect to ``connect``) and wait for it."""
     child = None
     if connect is None:
@@ -59,7 +60,7 @@ def start_emulator(scene: str, seed: int, latency_ms: float, prefix: str, connec
         child = subprocess.Popen(args)
     else:
         endpoint = connect
-    session = open_session(connect=[endpoint])
+    session = open_session(connect=[endpoint], tls=tls if connect is not None else None)
     link = SimLink(session, Keys(prefix), endpoint, child)
     deadline = time.monotonic() + wait_s
     while True:

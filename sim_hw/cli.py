@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 
-from drivers.zenoh_link import DEFAULT_SIM_PORT, loopback_endpoint
+from drivers.zenoh_link import DEFAULT_SIM_PORT, loopback_endpoint, tls_files
 from sim_hw.emulator import EmulatorConfig, Faults, HardwareEmulator
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
@@ -39,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1:PORT (0 = any free port)")
     p.add_argument("--endpoint", default=loopback_endpoint(DEFAULT_SIM_PORT), help="zenoh listen endpoint")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
+    for name, what in (("ca", "CA certificate"), ("key", "private key"), ("cert", "certificate")):
+        p.add_argument(f"--tls-{name}", default=None, help=f"mutual TLS {what} (with --endpoint tls/HOST:PORT)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S wall seconds (0 = run until Ctrl-C)")
     p.add_argument("--snapshot", metavar="PNG", help="render the scene with the robot at home to PNG and exit")
     p.add_argument("--viewer", action="store_true", help="open the interactive MuJoCo viewer (needs a display)")
@@ -73,13 +75,18 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"guidewalk-sim-hw: {e}", file=sys.stderr)
         return 2
+    try:
+        tls = tls_files(args.tls_ca, args.tls_key, args.tls_cert)
+    except ValueError as e:
+        print(f"guidewalk-sim-hw: {e}", file=sys.stderr)
+        return 2
     cfg = EmulatorConfig(scene=args.scene, scene_params=scene_params, seed=args.seed, clock=args.clock, speed=args.speed,
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
                          lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
                          depth_camera=args.depth, xsens_pty=args.xsens_pty,
                          state_rate_hz=args.state_rate, imu_rate_hz=args.imu_rate,
                          endpoint=args.endpoint,
-                         prefix=args.prefix, faults=faults)
+                         prefix=args.prefix, faults=faults, tls=tls)
     try:
         cfg.validate()
     except ValueError as e:

@@ -33,7 +33,8 @@ import zenoh
 from drivers import wire
 from drivers.joint_bus import JointCommand
 from drivers.robot import ROBOT, RobotDescription
-from drivers.zenoh_link import DEFAULT_SIM_PORT, Keys, loopback_endpoint, open_session, realtime_publisher
+from drivers.zenoh_link import (DEFAULT_SIM_PORT, Keys, TlsFiles, loopback_endpoint, open_session, realtime_publisher,
+                                validate_endpoint)
 from sim_hw.depth_camera import (CameraStats, DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
                                  snapshot_of)
 from sim_hw.lidar import DEFAULT_POINT_RATE
@@ -88,8 +89,12 @@ class EmulatorConfig:
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
+    tls: TlsFiles | None = None  # mutual TLS for an endpoint off loopback (tls/HOST:PORT)
 
     def validate(self) -> None:
+        validate_endpoint(self.endpoint, self.tls)
+        if self.tls is not None:
+            self.tls.validate()
         if self.scene not in SCENE_NAMES:
             raise ValueError(f"unknown scene {self.scene!r}; choose one of {', '.join(SCENE_NAMES)}")
         if self.clock not in ("realtime", "lockstep"):
@@ -190,7 +195,7 @@ class HardwareEmulator:
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
-        self._session = open_session(listen=[self.cfg.endpoint])
+        self._session = open_session(listen=[self.cfg.endpoint], tls=self.cfg.tls)
         s = self._session
         if self.cfg.clock == "realtime":  # late is lost: drop under congestion, as the robot's buses do
             self._pub = {"state": realtime_publisher(s, self.keys.joint_state),

@@ -173,3 +173,32 @@ def test_a_key_readable_by_others_is_refused(creds, tmp_path) -> None:
     leaky.chmod(0o644)
     with pytest.raises(ValueError, match="readable by others"):
         TlsFiles(ident.ca, leaky, ident.cert).validate()
+
+
+def test_the_runtime_drives_an_emulator_over_mutual_tls_and_a_plaintext_link_is_refused(creds, tmp_path) -> None:
+    import subprocess
+    import sys
+
+    site = creds["site"]
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    robot, op = site["robot"], site["operator"]
+    emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--endpoint", endpoint, "--prefix", "tlsemu",
+                            "--harness", "--quiet", "--motor-timeout-ms", "600", "--tls-ca", str(robot.ca),
+                            "--tls-key", str(robot.key), "--tls-cert", str(robot.cert)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        base = [sys.executable, "-m", "runtime.cli", "--sim", "--rig", "desktop", "--stand-only", "--prefix", "tlsemu",
+                "--no-status", "--teleop-endpoint", f"tcp/127.0.0.1:{free_port()}"]
+        plain = subprocess.run(base + ["--connect", f"tcp/192.0.2.1:{port}", "--out", str(tmp_path / "p")],
+                               capture_output=True, text=True, timeout=60)
+        assert plain.returncode == 2 and "tls/HOST:PORT" in plain.stderr, plain.stderr[-500:]
+        run = subprocess.run(base + ["--connect", endpoint, "--tls-ca", str(op.ca), "--tls-key", str(op.key),
+                                     "--tls-cert", str(op.cert), "--duration", "6", "--out", str(tmp_path / "r")],
+                             capture_output=True, text=True, timeout=120)
+        events = json.loads((tmp_path / "r" / "events.json").read_text())
+        assert any(e["kind"] == "harness" for e in events), (run.stderr[-1500:], events[-5:])  # it stood up
+        assert run.returncode == 0, run.stderr[-1500:]
+    finally:
+        emu.terminate()
+        emu.wait(timeout=20)
