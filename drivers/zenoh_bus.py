@@ -1,4 +1,11 @@
-"""Joint bus and IMU over zenoh: the runtime's link to the hardware emulator (or a zenoh robot bridge)."""
+"""Joint bus and IMU over zenoh: the runtime's link to the hardware emulator (or a zenoh robot bridge).
+
+Inputs are polled, not called back: each subscriber hands its samples to a one-slot zenoh ring (the
+newest replaces the one before, in zenoh's own threads), and ``latest()`` takes and decodes what is
+there when the control loop asks. A Python callback per sample would wake a Python thread 1000 times a
+second per input, each time competing with the control thread for the GIL; polled, the inputs cost
+one decode per tick.
+"""
 from __future__ import annotations
 
 import threading
@@ -14,6 +21,40 @@ from drivers.robot import NUM_JOINTS
 from drivers.zenoh_link import Keys, realtime_publisher
 
 
+class PolledLatest:
+    """The newest sample on ``key``, strictly decoded on demand: (header, message, received ns) or None.
+
+    Thread-safe: zenoh's ring handler must not be read from two threads at once, so ``poll`` holds a lock."""
+
+    def __init__(self, session: zenoh.Session, key: str, msg_type: wire.MsgType, name: str):
+        self.session, self.key = session, key
+        self.decoder = wire.Decoder(name, msg_type)
+        self._lock = threading.Lock()
+        self._latest: tuple[wire.Header, wire.Message, int] | None = None
+        self._sub = None
+
+    def start(self) -> None:
+        self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
+
+    def stop(self) -> None:
+        with self._lock:
+            if self._sub is not None:
+                self._sub.undeclare()
+                self._sub = None
+
+    def poll(self) -> tuple[tuple[wire.Header, wire.Message, int] | None, bool]:
+        """(newest decoded sample, whether it arrived since the last poll)."""
+        with self._lock:
+            sample = self._sub.try_recv() if self._sub is not None else None
+            if sample is None:
+                return self._latest, False
+            out = self.decoder(sample.payload.to_bytes())
+            if out is None:  # counted by the decoder; the last good sample stays
+                return self._latest, False
+            self._latest = (out[0], out[1], time.monotonic_ns())
+            return self._latest, True
+
+
 class ZenohJointBus:
     """Publishes JOINT_CMD, receives JOINT_STATE; ``send`` is one non-blocking put (~20 us)."""
 
@@ -23,7 +64,8 @@ class ZenohJointBus:
         self.joint_indices = tuple(joint_indices)
         self._mask = np.zeros(NUM_JOINTS, dtype=bool)
         self._mask[list(self.joint_indices)] = True
-        self._decoder = wire.Decoder("joint states", wire.MsgType.JOINT_STATE)
+        self._states = PolledLatest(session, keys.joint_state, wire.MsgType.JOINT_STATE, "joint states")
+        self._decoder = self._states.decoder
         self._seq = wire.Sequencer()
         self._lock = threading.Lock()
         self._latest: JointState | None = None
@@ -35,18 +77,18 @@ class ZenohJointBus:
 
     def start(self) -> None:
         self._pub = realtime_publisher(self.session, self.keys.joint_cmd)
-        self._sub = self.session.declare_subscriber(self.keys.joint_state, self._on_state)
+        self._states.start()
 
     def stop(self) -> None:
-        self._sub.undeclare()
+        self._states.stop()
         self._pub.undeclare()
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        out = self._decoder(sample.payload.to_bytes())
-        if out is None:
+    def _poll(self) -> None:
+        out, new = self._states.poll()
+        if not new:
             return
-        header, msg = out
-        st = JointState(msg.q, msg.qd, msg.tau, header.stamp_ns, time.monotonic_ns())
+        header, msg, received = out
+        st = JointState(msg.q, msg.qd, msg.tau, header.stamp_ns, received)
         with self._lock:
             self._latest = st
             self.damping_reported = msg.damping
@@ -68,10 +110,12 @@ class ZenohJointBus:
         self.sent += 1
 
     def latest(self) -> JointState | None:
+        self._poll()
         with self._lock:
             return self._latest
 
     def health(self, stats: bool = True) -> BusHealth:  # counters are cheap here: ``stats`` changes nothing
+        self._poll()
         with self._lock:
             damping = self.damping_reported
         rejected = sum(self._decoder.rejected.values())
@@ -86,25 +130,18 @@ class LatestSubscriber:
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: wire.MsgType, name: str):
         self.session, self.key = session, key
-        self.decoder = wire.Decoder(name, msg_type)
-        self._lock = threading.Lock()
-        self._latest: tuple[int, int, wire.Message] | None = None
+        self._polled = PolledLatest(session, key, msg_type, name)
+        self.decoder = self._polled.decoder
 
     def start(self) -> None:
-        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+        self._polled.start()
 
     def stop(self) -> None:
-        self._sub.undeclare()
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        out = self.decoder(sample.payload.to_bytes())
-        if out is not None:
-            with self._lock:
-                self._latest = (out[0].stamp_ns, time.monotonic_ns(), out[1])
+        self._polled.stop()
 
     def latest_message(self) -> tuple[int, int, wire.Message] | None:
-        with self._lock:
-            return self._latest
+        out, _ = self._polled.poll()
+        return None if out is None else (out[0].stamp_ns, out[2], out[1])
 
 
 class ZenohImu(LatestSubscriber):
