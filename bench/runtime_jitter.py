@@ -39,7 +39,7 @@ def inference_ms(calls: int = 2000) -> dict:
     c = runner.contract
     meas = dict(pose_cmd=np.zeros((1, 3)), base_ang_vel=np.zeros((1, 3)), projected_gravity=np.array([[0, 0, -1.0]]),
                 joint_pos=np.asarray(c.default_q)[None], joint_vel=np.zeros((1, 26)), time_left=np.array([10.0]),
-                height_scan=np.full((1, 187), 1.8), depth=np.zeros((1, 18, 32)))
+                height_scan=np.full((1, 187), 1.8), depth=np.zeros((1, 18, 32)), walk_steps=np.array([0]))
     t = []
     for _ in range(calls):
         t0 = time.perf_counter()

@@ -1,6 +1,6 @@
 """Teleop under flood: e-stop latency and the robot's inputs while 4 zenoh sessions hammer the runtime.
 
-Runs ``guidewalk-sim-hw`` and ``guidewalk-run --sim --connect --rig desktop --stand-only`` as two
+Runs ``guidewalk-sim-hw`` and ``guidewalk-run --sim --connect --rig desktop|robot --stand-only`` as two
 processes, as on a robot, and attacks the runtime's teleop endpoint from this one. Each round: the robot
 stands (in the emulator's harness, so a damped robot hangs still and can be reset), a burst of
 requests (status queries, 2000 by default, from 4 sessions; or 1 MB requests back to back) goes out,
@@ -158,6 +158,8 @@ def run(argv: list[str] | None = None) -> dict:
     p.add_argument("--mb-rounds", type=int, default=2, help="rounds with 1 MB requests instead (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="2 rounds of 400 requests and one 1 MB round: the code path in seconds")
     p.add_argument("--out", type=Path, default=None, help="write flood.json and flood.png here")
+    p.add_argument("--rig", choices=("desktop", "robot"), default="desktop",
+                   help="the runtime's watchdogs: the desktop rig's slack (default) or the robot's own (50 ms)")
     args = p.parse_args(argv)
     if args.quick:
         args.rounds, args.requests, args.mb_rounds = 2, 400, 1
@@ -165,7 +167,7 @@ def run(argv: list[str] | None = None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="teleop_flood_"))
     emu_ep, teleop_ep = loopback_endpoint(free_port()), loopback_endpoint(free_port())
     emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--endpoint", emu_ep, "--prefix", PREFIX,
-                            "--harness", "--quiet", "--motor-timeout-ms", "600"])
+                            "--harness", "--quiet", "--motor-timeout-ms", "600" if args.rig == "desktop" else "100"])
     run = None
     try:
         emu_session = open_session(connect=[emu_ep])
@@ -179,7 +181,7 @@ def run(argv: list[str] | None = None) -> dict:
                 if time.monotonic() > deadline:
                     raise
         run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--connect", emu_ep, "--prefix", PREFIX,
-                                "--rig", "desktop", "--stand-only", "--no-status", "--teleop-endpoint", teleop_ep,
+                                "--rig", args.rig, "--stand-only", "--no-status", "--teleop-endpoint", teleop_ep,
                                 "--duration", "3600", "--out", str(tmp / "run")], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
         operator = open_session(connect=[teleop_ep])
@@ -248,7 +250,7 @@ def run(argv: list[str] | None = None) -> dict:
                              "flood": {k: max(r["input_age_max_ms"][k] for r in flooded) for k in ("joint_state", "imu")}},
         "absorbed_per_s": float(np.median([r["absorbed_per_s"] for r in rows if r["kind"] == "requests"])),
         "stale_input_faults": stale, "faults": summary["faults"], "overruns": summary["overruns"],
-        "lateness_ms": summary["lateness_ms"], "input_age_ms": summary["input_age_ms"],
+        "lateness_ms": summary["lateness_ms"], "input_age_ms": summary["input_age_ms"], "rig": args.rig,
     }
     ja, ia = summary["input_age_ms"]["joint_state"], summary["input_age_ms"]["imu"]
     print(f"e-stop -> damping on the bus under flood: p50 {out['estop_to_damp_ms']['p50']:.2f} ms, "

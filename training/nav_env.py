@@ -94,6 +94,16 @@ class NavConfig:
     # one fell in 3 of 10 lockstep halts, and in 10 of 10 when STAND came straight from the walk.
     halt_fraction: float = 0.15
     halt_after_s: float = 1.0
+    # Extra seconds on each goal's budget (the contract's rule), drawn uniformly from this range per episode:
+    # a student that saw only the rule paced itself by it, and through the lockstep rig it detoured reliably
+    # only with 16 s more than the rule gave it. Drawn, it sees slack and hurry alike, so the runtime can give
+    # the rule again (extra_time_budget_s 0). (0, 0): the rule alone, as the paper's evaluation uses.
+    extra_budget_s: tuple[float, float] = (0.0, 0.0)
+
+    def validate(self) -> None:
+        lo, hi = self.extra_budget_s
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi <= 120.0):
+            raise ValueError(f"extra_budget_s must be a range within [0, 120] s, got {self.extra_budget_s!r}")
 
 
 class DepthRaycaster:
@@ -151,6 +161,7 @@ class KuavoNavEnv(KuavoLocoEnv):
 
     def __init__(self, cfg: NavConfig = NavConfig(), teacher: TeacherFn | None = None,
                  contract: PolicyContract = DEFAULT_CONTRACT):
+        cfg.validate()
         self.nav = cfg
         self.contract = contract
         self.teacher = teacher
@@ -228,6 +239,9 @@ class KuavoNavEnv(KuavoLocoEnv):
         self.goal[ids] = np.concatenate([goal_xy, rng.uniform(-math.pi, math.pi, (k, 1))], 1)
         dist = np.linalg.norm(goal_xy - self.spawn_xy[ids], axis=1)
         budget = self.contract.default_time_budget(dist)
+        lo, hi = cfg.extra_budget_s
+        if hi > 0:  # drawn only then, so that without it the random stream is as before
+            budget = budget + rng.uniform(lo, hi, k)
         self.budget_steps[ids] = np.round(budget / self.cfg.policy_dt).astype(np.int64)
         self.scan_bias[ids] = rng.uniform(-cfg.scan_bias_m, cfg.scan_bias_m, k)
         self.min_obstacle_distance[ids] = np.inf

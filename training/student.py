@@ -40,7 +40,8 @@ PRESETS: dict[str, dict] = {
               "ppo_iterations": 2, "steps": 6, "epochs": 1, "minibatches": 2, "lr": 1e-3, "critic_warmup": 1},
     # cpu: a tenth of the paper's learning rate and 20 critic-only updates first (see training.finetune.PPOBC)
     "cpu": {"envs": 128, "levels": 3, "obstacle_rows": 3, "detour_rows": 2, "dagger": DAggerConfig(rounds=300, steps_per_round=24),
-            "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4, "lr": 1e-4, "critic_warmup": 20},
+            "ppo_iterations": 1000, "steps": 24, "epochs": 4, "minibatches": 4, "lr": 1e-4, "critic_warmup": 20,
+            "extra_budget_s": (0.0, 16.0)},
     "paper": {"envs": 2048, "levels": 10, "obstacle_rows": 3, "detour_rows": 2, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
                                                                  batch_size=12288, updates_per_round=20),
               "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4, "lr": 1e-3, "critic_warmup": 0},
@@ -81,7 +82,8 @@ def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: 
     that saw one layout per level learnt those layouts."""
     p = PRESETS[preset]
     types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
-    cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels)
+    cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels,
+                    extra_budget_s=p.get("extra_budget_s", (0.0, 0.0)))
     cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
                       arms_active=teacher.arms_active, terrain=TerrainConfig(types=types, levels=p["levels"]))

@@ -97,7 +97,11 @@ def test_teleop_estop_and_bad_requests_through_the_running_runtime(tmp_path, sim
         assert st["state"] == "STAND", f"{st}{_runtime_output(run, out)}"  # rejected requests change nothing
         stop = subprocess.run([*teleop, "estop"], capture_output=True, text=True, timeout=60)
         assert stop.returncode == 0
-        run.wait(timeout=60)
+        st = json.loads(subprocess.run([*teleop, "status"], capture_output=True, text=True, timeout=60).stdout)
+        assert st["state"] == "DAMP" and st["latched"] == "e-stop", st  # held until a reset, the run goes on
+        run.terminate()
+        _, err = run.communicate(timeout=60)
+        assert run.returncode == 1 and "DAMP latched: e-stop" in err, err[-1000:]  # it ended latched
     finally:
         if run.poll() is None:
             run.terminate()  # the runtime damps, writes its run folder and stops its emulator

@@ -182,6 +182,27 @@ def test_halts_move_the_goal_under_the_robot_with_a_fresh_budget_as_the_runtime_
             KuavoNavEnv(replace(cfg, **bad))
 
 
+def test_goal_budgets_are_the_rule_plus_a_drawn_extra_within_bounds_and_the_cpu_preset_draws_them():
+    from training.student import PRESETS
+
+    cfg = NavConfig(levels="uniform", halt_fraction=0.0, extra_budget_s=(2.0, 10.0))
+    cfg.env = replace(cfg.env, num_envs=64, nthread=1, terrain=TerrainConfig(types=("flat",), levels=1))
+    env = KuavoNavEnv(cfg)
+    try:
+        dist = np.linalg.norm(env.goal[:, :2] - env.spawn_xy, axis=1)
+        extra = env.time_left() - env.contract.default_time_budget(dist)
+        assert np.all((extra >= 2.0 - 0.02) & (extra <= 10.0 + 0.02)), extra
+        assert extra.max() - extra.min() > 4.0  # drawn, not fixed
+        np.testing.assert_array_equal(env.episode_limit(), env.budget_steps)  # an episode runs to its own budget
+    finally:
+        env.close()
+    assert PRESETS["cpu"]["extra_budget_s"] == (0.0, 16.0)
+    assert NavConfig().extra_budget_s == (0.0, 0.0)  # evaluation keeps the paper's rule
+    for bad in ((5.0, 1.0), (-1.0, 2.0), (0.0, float("inf")), (0.0, 500.0)):
+        with pytest.raises(ValueError, match="extra_budget_s"):
+            KuavoNavEnv(replace(cfg, extra_budget_s=bad))
+
+
 def test_student_clock_is_the_phase_of_the_teachers_reference(env):
     """The teacher's actions ride on a phase-indexed reference: the student's gait clock must be that phase,
     step after step, whatever the guidance commands (the teacher env's clock rests at zero command)."""
