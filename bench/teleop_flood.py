@@ -205,7 +205,8 @@ def run(argv: list[str] | None = None) -> dict:
             rep = _teleop(operator, "estop", {"op": "estop", "client": "pendant", "seq": i})
             t_reply = time.monotonic()
             result = attacker.result() if attacker is not None else {"sent": 0, "send_s": 0.0, "replies": 0}
-            after = _status(operator)  # its input ages: the last 2 s, burst included
+            after = _wait_state(operator, "DAMP", 2.0)  # latched by the tick after the e-stop; its input ages:
+            # the last 2 s, burst included
             answered = after["teleop"]["answered"] - before["teleop"]["answered"]
             latency = None if watch.t_damp is None else (watch.t_damp - t_send) * 1e3
             row = {"round": i, "kind": kind, "estop_accepted": rep["accepted"], "estop_to_damp_ms": latency,

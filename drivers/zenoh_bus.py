@@ -32,6 +32,8 @@ class PolledLatest:
         self._lock = threading.Lock()
         self._latest: tuple[wire.Header, wire.Message, int] | None = None
         self._sub = None
+        # a one-slot ring keeps only the newest sample, so a bad message that a good one followed before the
+        # next poll is neither decoded nor counted: the counts are of what the loop would have used
 
     def start(self) -> None:
         self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
@@ -64,26 +66,44 @@ class ZenohJointBus:
         self.joint_indices = tuple(joint_indices)
         self._mask = np.zeros(NUM_JOINTS, dtype=bool)
         self._mask[list(self.joint_indices)] = True
-        self._states = PolledLatest(session, keys.joint_state, wire.MsgType.JOINT_STATE, "joint states")
-        self._decoder = self._states.decoder
+        self._states: PolledLatest | None = None  # made by start(): a bus that never starts needs no session
+        self._decoder = wire.Decoder("joint states", wire.MsgType.JOINT_STATE)
         self._seq = wire.Sequencer()
         self._lock = threading.Lock()
         self._latest: JointState | None = None
-        self.damping_reported = False
+        self._damping_reported = False
         self.sent = 0
         self.last_sent_seq = 0
-        self.applied_latency_ns: list[int] = []  # command stamp -> applied in the drives, same host clock
+        self._applied_latency_ns: list[int] = []  # command stamp -> applied in the drives, same host clock
         self._last_applied_seq = 0
 
     def start(self) -> None:
         self._pub = realtime_publisher(self.session, self.keys.joint_cmd)
+        self._states = PolledLatest(self.session, self.keys.joint_state, wire.MsgType.JOINT_STATE, "joint states")
+        self._states.decoder = self._decoder
         self._states.start()
 
     def stop(self) -> None:
         self._states.stop()
         self._pub.undeclare()
 
+    @property
+    def damping_reported(self) -> bool:
+        """The newest joint state says the drives damp (their command timeout)."""
+        self._poll()
+        with self._lock:
+            return self._damping_reported
+
+    @property
+    def applied_latency_ns(self) -> list[int]:
+        """Command stamp -> applied in the drives, per applied command seen in a polled state."""
+        self._poll()
+        with self._lock:
+            return list(self._applied_latency_ns)
+
     def _poll(self) -> None:
+        if self._states is None:
+            return
         out, new = self._states.poll()
         if not new:
             return
@@ -91,10 +111,10 @@ class ZenohJointBus:
         st = JointState(msg.q, msg.qd, msg.tau, header.stamp_ns, received)
         with self._lock:
             self._latest = st
-            self.damping_reported = msg.damping
+            self._damping_reported = msg.damping
             new_cmd = msg.applied_cmd_seq != self._last_applied_seq and msg.applied_at_ns > 0
-            if new_cmd and len(self.applied_latency_ns) < 100000:
-                self.applied_latency_ns.append(msg.applied_at_ns - msg.applied_cmd_stamp_ns)
+            if new_cmd and len(self._applied_latency_ns) < 100000:
+                self._applied_latency_ns.append(msg.applied_at_ns - msg.applied_cmd_stamp_ns)
             self._last_applied_seq = msg.applied_cmd_seq
 
     def send(self, cmd: JointCommand) -> None:
@@ -117,7 +137,7 @@ class ZenohJointBus:
     def health(self, stats: bool = True) -> BusHealth:  # counters are cheap here: ``stats`` changes nothing
         self._poll()
         with self._lock:
-            damping = self.damping_reported
+            damping = self._damping_reported
         rejected = sum(self._decoder.rejected.values())
         counters = {"sent": self.sent, "received": self._decoder.accepted, "rejected": rejected}
         if damping and self.sent:

@@ -173,5 +173,6 @@ class RemoteExteroception(_WithDepth):
     def health(self) -> dict:
         with self._lock:
             status = copy.deepcopy(self._status)
+        self._pose.latest_message(), self._scan.latest_message()  # polled: what waits is decoded (and counted)
         rejected = {d.name: dict(d.rejected) for d in (self._pose.decoder, self._scan.decoder) if d.rejected}
         return {**status, "rejected": rejected, "depth": self.depth_source.health().__dict__}

@@ -159,10 +159,14 @@ def test_a_burst_of_2000_requests_from_4_sessions_does_not_hold_up_an_estop(srv:
     t_send = time.monotonic()
     rep = srv.ask(clients[0], _estop(), role="estop")
     latency_ms = (time.monotonic() - t_send) * 1e3
+    answered_then = srv.server.health()["answered"]
     for t in threads:
         t.join()
     burst_s = time.monotonic() - t0
     assert rep["accepted"] and sent["n"] == 2000
-    assert latency_ms < 50.0, f"e-stop answered {latency_ms:.1f} ms after it was sent, during a {burst_s:.2f} s burst"
+    # the e-stop jumps the flood: answered long before the server has worked through it (the flood runs in
+    # this process, so absolute times measure the GIL here; bench/teleop_flood.py measures them apart)
+    assert answered_then < 1000, answered_then
+    assert latency_ms < 200.0, f"e-stop answered {latency_ms:.1f} ms after it was sent, during a {burst_s:.2f} s burst"
     assert any(r.op == "estop" for r in srv.handled)
     assert srv.server.health()["serving"]

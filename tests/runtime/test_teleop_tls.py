@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import time
 from pathlib import Path
 from typing import Iterator
 
@@ -130,6 +131,13 @@ def test_an_observer_cannot_send_goal_or_reset(server: TlsServer, creds) -> None
         rep = _ask(s, server.keys.prefix, "observer", GOAL, signer)  # its own key: the server refuses the op
         assert not rep["accepted"] and rep["reason"].startswith("forbidden:")
         assert _ask(s, server.keys.prefix, "observer", {"op": "status", "client": "c", "seq": 6}, signer)["accepted"]
+        sub = s.declare_subscriber(server.keys.status, zenoh.handlers.FifoChannel(4))  # the 10 Hz stream reaches it
+        deadline = time.monotonic() + 5.0
+        while (sample := sub.try_recv()) is None:
+            assert time.monotonic() < deadline, "no status sample reached the observer"
+            time.sleep(0.02)
+        assert wire.decode(sample.payload.to_bytes(), wire.MsgType.STATUS)[1].body["state"] == "STAND"
+        sub.undeclare()
     assert server.handled == []
 
 

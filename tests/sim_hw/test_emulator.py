@@ -71,10 +71,12 @@ def test_static_friction_holds_a_joint_under_sub_threshold_torque():
 
 
 def _run_bus(bus: ZenohJointBus, seconds: float, rate_hz: float = 100.0) -> None:
+    """Send and read the bus as the control loop does: a command and a ``latest()`` each period."""
     period = 1.0 / rate_hz
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         bus.send(hold())
+        bus.latest()
         time.sleep(period)
 
 
