@@ -14,14 +14,15 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 import zenoh
 
 from drivers import wire
 from drivers.zenoh_link import Keys
-from perception.depth import DepthTransform
+
+DepthTransform = Callable[[np.ndarray], np.ndarray]  # metres (H, W) -> the policy's depth (18, 32); perception's
 
 
 class DepthSourceUnavailable(RuntimeError):
@@ -89,7 +90,7 @@ class LatestDepth:
 class ZenohDepthSource:
     """Subscribes to the DEPTH topic; strict decode and the transform run on this source's own thread."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, transform: DepthTransform = DepthTransform(),
+    def __init__(self, session: zenoh.Session, keys: Keys, transform: DepthTransform,
                  stale_ms: float = 300.0):
         self.session, self.keys = session, keys
         self._core = LatestDepth(transform, stale_ms)

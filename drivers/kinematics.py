@@ -60,3 +60,11 @@ def standing_base_pose(q: np.ndarray | None = None, robot: RobotDescription = RO
     r = rot_y(pitch)
     corners = np.vstack([foot_corners("l", q, robot), foot_corners("r", q, robot)]) @ r.T
     return float(-corners[:, 2].min()), pitch
+
+
+def quat_gravity_yaw(quat: np.ndarray) -> tuple[np.ndarray, float]:
+    """Projected gravity in the body frame and yaw from a wxyz quaternion."""
+    w, x, y, z = quat
+    gravity = -np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    return gravity, yaw

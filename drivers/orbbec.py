@@ -21,8 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.depth_source import DepthHealth, DepthSourceUnavailable, LatestDepth
-from perception.depth import DepthTransform
+from drivers.depth_source import DepthHealth, DepthSourceUnavailable, DepthTransform, LatestDepth
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +47,8 @@ def depth_to_metres(raw: np.ndarray, scale_mm: float, rotate_180: bool) -> np.nd
 class OrbbecDepthSource:
     """A ``DepthSource`` on the real camera: frames are read, converted and transformed on its own thread."""
 
-    def __init__(self, width: int = 1280, height: int = 800, fps: int = 30,
-                 transform: DepthTransform = DepthTransform(), rotate_180: bool = True, filters: bool = True,
+    def __init__(self, transform: DepthTransform, width: int = 1280, height: int = 800, fps: int = 30,
+                 rotate_180: bool = True, filters: bool = True,
                  stale_ms: float = 300.0, timeout_ms: int = 100):
         self._sdk = _sdk()  # fail at construction: without the SDK this source cannot exist
         self.width, self.height, self.fps = width, height, fps

@@ -27,7 +27,6 @@ from runtime.config import (DESKTOP_RIG, DESKTOP_RIG_MOTOR_TIMEOUT_MS, RuntimeCo
                             with_desktop_rig)
 from runtime.control import ControlLoop, Goal, default_goal_budget, freeze_startup_heap
 from runtime.state_machine import NO_POLICY, Mode
-from sim_hw.scenes import SCENE_NAMES, build_scene, parse_scene_params
 
 log = logging.getLogger("guidewalk")
 
@@ -46,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, what in (("ca", "CA certificate"), ("key", "private key"), ("cert", "certificate")):
         p.add_argument(f"--tls-{name}", type=Path, default=None, help=f"mutual TLS {what} for --connect tls/HOST:PORT")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
-    p.add_argument("--scene", default="course", choices=SCENE_NAMES, help="emulator scene (--sim)")
+    p.add_argument("--scene", default="course", help="emulator scene (--sim; guidewalk-sim-hw --help lists them)")
     p.add_argument("--scene-params", default=None, metavar="JSON",
                    help='the scene builder\'s parameters (--sim), e.g. \'{"offset": 0.2, "yaw_deg": 15}\' for detour')
     p.add_argument("--goal", metavar="X,Y,YAW", help="walk to this goal once standing (odometry frame)")
@@ -283,8 +282,9 @@ class Run:
         parts = [bus, imu, gt]
         if extero is not None:
             from drivers.depth_source import ZenohDepthSource
+            from perception.depth import DepthTransform
 
-            extero.depth_source = ZenohDepthSource(link.session, link.keys)
+            extero.depth_source = ZenohDepthSource(link.session, link.keys, DepthTransform())
             parts.append(extero)
         pose_src = extero if extero is not None and extero.provides_pose else gt
         self.closers = [link.close] + ([self.perception.close] if self.perception is not None else [])
@@ -292,12 +292,16 @@ class Run:
 
     @cached_property
     def scene_params(self) -> dict:
-        return parse_scene_params(self.args.scene, self.args.seed, self.args.scene_params)
+        from runtime.sim_link import scene_params
+
+        return scene_params(self.args.scene, self.args.seed, self.args.scene_params)
 
     @cached_property
     def scene(self):
         """The emulator's scene, as this run asked for it (ground-truth height scan, scoring, the plot)."""
-        return build_scene(self.args.scene, seed=self.args.seed, **self.scene_params)
+        from runtime.sim_link import build_sim_scene
+
+        return build_sim_scene(self.args.scene, self.args.seed, self.scene_params)
 
     def open_robot(self):
         """The robot's drivers from the config's ``io`` section (no emulator, no ground truth)."""
@@ -447,7 +451,7 @@ class Run:
             # the run folder scores ground truth in --sim, whatever the runtime's pose source; odometry on the robot
             truth = (self.gt or loop.pose_src).latest()
             if truth is not None:
-                from runtime.control import quat_gravity_yaw
+                from drivers.kinematics import quat_gravity_yaw
 
                 self.trajectory.append((now - self.t0, float(truth[1][0]), float(truth[1][1]), quat_gravity_yaw(truth[2])[1]))
             if st.mode == Mode.STAND.value:
@@ -545,7 +549,7 @@ class Run:
         odo, truth = self.extero.latest(), self.gt.latest()
         if odo is not None and truth is not None:
             out["odometry_error_m"] = round(float(np.linalg.norm(odo[1][:2] - truth[1][:2])), 4)
-            from runtime.control import quat_gravity_yaw
+            from drivers.kinematics import quat_gravity_yaw
 
             yaw = quat_gravity_yaw(truth[2])[1]
             scan = self.extero.height_scan(odo[1], quat_gravity_yaw(odo[2])[1])  # in the odometry frame
@@ -677,7 +681,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--rig lockstep runs the zenoh bus and ground-truth odometry only: the CAN motors "
                              "(socketcand) and the LiDAR chain run on the wall clock")
         parse_goal(args.goal)
-        parse_scene_params(args.scene, args.seed, args.scene_params)
+        if args.sim:
+            from runtime.sim_link import scene_params
+
+            scene_params(args.scene, args.seed, args.scene_params)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
         if args.connect is not None:

@@ -26,6 +26,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from drivers.joint_bus import JointBus, JointCommand
+from drivers.kinematics import quat_gravity_yaw
 from drivers.robot import ROBOT, RobotDescription
 from policy.contract import PolicyContract, pose_command
 from runtime.clock import Clock, WallClock
@@ -86,14 +87,6 @@ class Goal:
     budget_s: float
     t_set: float  # the runtime clock's seconds
     halt: str | None = None  # why the goal is where the robot was: a halt (``ControlLoop.halt``)
-
-
-def quat_gravity_yaw(quat: np.ndarray) -> tuple[np.ndarray, float]:
-    """Projected gravity in the body frame and yaw from a wxyz quaternion."""
-    w, x, y, z = quat
-    gravity = -np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
-    yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-    return gravity, yaw
 
 
 @dataclass

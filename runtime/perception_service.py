@@ -31,7 +31,7 @@ import zenoh
 
 from drivers import wire
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
-from runtime.control import quat_gravity_yaw
+from drivers.kinematics import quat_gravity_yaw
 from runtime.exteroception import LidarPerception
 
 log = logging.getLogger(__name__)

@@ -138,14 +138,16 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
         from drivers.zenoh_bus import ZenohImu
 
         imu = ZenohImu(session, keys)
+    from perception.depth import DepthTransform
+
     if cfg.depth == "orbbec":
         from drivers.orbbec import OrbbecDepthSource
 
-        depth = OrbbecDepthSource()
+        depth = OrbbecDepthSource(DepthTransform())
     else:
         from drivers.depth_source import ZenohDepthSource
 
-        depth = ZenohDepthSource(session, keys)
+        depth = ZenohDepthSource(session, keys, DepthTransform())
     if cfg.perception == "inline":
         from runtime.exteroception import LidarExteroception
 

@@ -1,4 +1,6 @@
-"""The hardware-in-the-loop side of ``guidewalk-run --sim``: start or connect to the emulator."""
+"""The hardware-in-the-loop side of ``guidewalk-run --sim``: start or connect to the emulator, and the
+scenes it runs. The only module of ``runtime`` that touches ``sim_hw``, and only inside functions: the
+robot needs no MuJoCo."""
 from __future__ import annotations
 
 import logging
@@ -12,6 +14,28 @@ import zenoh
 from drivers.zenoh_link import Keys, TlsFiles, free_port, loopback_endpoint, open_session, request
 
 log = logging.getLogger(__name__)
+
+
+def scene_names() -> tuple[str, ...]:
+    from sim_hw.scenes import SCENE_NAMES
+
+    return tuple(SCENE_NAMES)
+
+
+def scene_params(scene: str, seed: int, text: str | None) -> dict:
+    """The scene builder's parameters from ``--scene-params`` JSON (ValueError naming what is wrong)."""
+    from sim_hw.scenes import SCENE_NAMES, parse_scene_params
+
+    if scene not in SCENE_NAMES:
+        raise ValueError(f"--scene {scene!r}: choose one of {', '.join(SCENE_NAMES)}")
+    return parse_scene_params(scene, seed, text)
+
+
+def build_sim_scene(scene: str, seed: int, params: dict):
+    """The emulator's scene as the run asked for it (ground-truth height scan, scoring, the plot)."""
+    from sim_hw.scenes import build_scene
+
+    return build_scene(scene, seed=seed, **params)
 
 
 @dataclass

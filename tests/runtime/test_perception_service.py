@@ -2,6 +2,8 @@
 counted and dropped, and the service process starting on free ports and publishing its status."""
 from __future__ import annotations
 
+from perception.depth import DepthTransform
+
 import time
 
 import numpy as np
@@ -18,7 +20,7 @@ def test_remote_exteroception_reads_valid_messages_and_drops_bad_ones(wait_for):
     keys = Keys("t_perception")
     pub_session, sub_session = open_session(listen=[ep]), open_session(connect=[ep])
     try:
-        ext = RemoteExteroception(sub_session, keys, ZenohDepthSource(sub_session, keys))
+        ext = RemoteExteroception(sub_session, keys, ZenohDepthSource(sub_session, keys, DepthTransform()))
         ext.start()
         pose_pub = pub_session.declare_publisher(keys.odometry_pose)
         scan_pub = pub_session.declare_publisher(keys.height_scan)

@@ -190,7 +190,7 @@ def test_thread_publishes_and_zenoh_source_transforms(wall, link) -> None:
 
     published: list[DepthFrame] = []
     pub = DepthPublisher(emu, keys)
-    source = ZenohDepthSource(runtime, keys, stale_ms=250.0)
+    source = ZenohDepthSource(runtime, keys, DepthTransform(), stale_ms=250.0)
     source.start()
     thread = DepthCameraThread(model, get_snapshot, lambda f: (published.append(f), pub(f)), DepthCameraConfig())
     thread.start()
@@ -290,7 +290,7 @@ def _render_children() -> list[int]:
 
 def test_malformed_depth_messages_are_counted_not_raised(link) -> None:
     emu, runtime, keys = link
-    source = ZenohDepthSource(runtime, keys)
+    source = ZenohDepthSource(runtime, keys, DepthTransform())
     source.start()
     pub = emu.declare_publisher(keys.depth)
     good = wire.encode(wire.DepthMsg(np.full((36, 64), 1.5, np.float32)), 1)
@@ -324,7 +324,7 @@ def test_orbbec_without_sdk_names_the_pip_package() -> None:
     except ImportError:
         pass
     with pytest.raises(DepthSourceUnavailable, match=f"pip install {PIP_PACKAGE}"):
-        OrbbecDepthSource()
+        OrbbecDepthSource(DepthTransform())
 
 
 def test_orbbec_frames_become_upright_metres() -> None:

@@ -1,6 +1,8 @@
 """The hardware emulator behaves like hardware: PD response, friction, latency, lockstep, timeouts."""
 from __future__ import annotations
 
+from perception.depth import DepthTransform
+
 import os
 import subprocess
 import sys
@@ -129,7 +131,7 @@ def test_lockstep_steps_report_their_last_samples_and_render_every_due_depth_fra
 
     emu = emulator_factory(clock="lockstep", depth_camera=True)
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
-    bus, imu, depth = ZenohJointBus(session, keys), ZenohImu(session, keys), ZenohDepthSource(session, keys)
+    bus, imu, depth = ZenohJointBus(session, keys), ZenohImu(session, keys), ZenohDepthSource(session, keys, DepthTransform())
     frames: list[int] = []
     counter = session.declare_subscriber(keys.depth, lambda sample: frames.append(1))
     for part in (bus, imu, depth):
