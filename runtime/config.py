@@ -74,12 +74,8 @@ class RuntimeConfig:
     goal_tolerance_m: float = 0.5
     goal_heading_tolerance_rad: float = 0.5
     default_time_budget_s: float | None = None  # None: the policy contract's rule plus extra_time_budget_s
-    # seconds added to the contract's training rule (d / 0.5 m/s + 4 s) for a goal given without a budget.
-    # The student paces itself by its time left: pressed, it walks straight at a wall, turns late and, round
-    # a wall's left end, loops back. Lockstep rig, shipped student (bench/hil_detours.py --layouts 16,
-    # bench/hil_seeds.py; README, session 17): +0 s 18 of 24 runs arrived (flat 5 m in 7.3 s), +6 s 21,
-    # +10 s 22 (flat 12.1 s), +16 s 24 of 24 with the course in 18.8 s and flat 5 m in 17.3 s. Reliability
-    # first: a faster walk is a teleop --time or this key away.
+    # seconds added to the contract's training rule (d / 0.5 m/s + 4 s) for a goal given without a budget: the
+    # shipped student detours reliably only with slack (docs/training_recipe.md, runtime time budget).
     extra_time_budget_s: float = 16.0
     budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> halt
     # halt (a spent budget, a teleop cancel): the goal moves to where the robot is, with the budget of a

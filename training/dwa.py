@@ -78,14 +78,8 @@ class DWAConfig:
     # into the turn-in-place fallback, which left 17 % of sandbox runs circling short of the goal.
     full_speed_bearing: float = math.pi / 4
     turning_speed: float = 0.3
-    # A goal further than this behind on the right is treated as on the left (mirrored in the robot's
-    # frame for the heading, speed and fallback terms; obstacles are untouched), so a robot facing away
-    # always turns left to it. Directly behind, left and right score alike and the choice follows the
-    # sign of a near-zero y, labels an MSE student may average to no turn: the Stage-1 student from
-    # teacher 3700 at round 1640 walked straight away from the goal in 6 of 32 spawns facing away (at
-    # round 1840, on the same labels, none did). π, the default, disables it: 200 DAgger rounds on 3π/4
-    # labels (1841-2040) gave a student no better (level-1 obstacle fields, 64 robots: 59 % arrived,
-    # round 1840 63 %), so it stays an option until a student is shown to gain from it.
+    # A goal further than this behind on the right is treated as on the left, so a robot facing away always
+    # turns the same way; off (π) by default: docs/training_recipe.md, behind bearing.
     behind_bearing: float = math.pi
     goal_tolerance: float = 0.2
     stall_speed: float = 0.06  # best command and current speed both below this: blocked, turn in place

@@ -107,24 +107,8 @@ class EnvConfig:
     rewards: RewardConfig = field(default_factory=RewardConfig)
     amp: bool = True
     max_init_level: int = 0
-    # Terrain curriculum. "distance" (legged_gym's): up a level after walking half a tile, down after
-    # less than a quarter of the commanded distance. Under commands that turn at up to 1 rad/s few robots
-    # walk 4 m from their spawn: at teacher iteration 890, 74 % of them were still at level 0 (2 cm
-    # rises) and 4 % beyond level 1, and the composite teacher fell on every level-1 (5 cm) flight.
-    # "survival": up after an episode that ran out without a fall, down after a fall, so a robot
-    # climbs to the levels it falls on about half the time, whatever it was told to walk. Iterations
-    # 891-1100 under it: mean level 0.35 -> 0.84, level-0 falls on the down tiles 29 / 25 % -> 12 / 4 %.
-    # "progress": up after an episode that got as far along its tile as the tile's goal (past the stairs,
-    # ramp or beam; a fall after that, off a landing's far edge say, does not undo it: until iteration
-    # 2450 it did, and robots that climbed and walked on were demoted); down after a fall short of the goal,
-    # or after an episode whose commands would have carried it a metre past the goal without turning it
-    # more than 45° (the commanded forward speed and yaw rate integrated) and that did not get there.
-    # Walked distance alone does not tell a stuck robot: at the first riser teacher 1840 turned and walked
-    # along it (81 % of its commanded path forward).
-    # Under "survival" teacher 1840 had learnt to stop at the features: walking straight at 0.6 m/s for
-    # 10 s on level-1 tiles it fell on none, and on none of 20 climbed the first 5 cm riser (it walked
-    # 1.1-2.0 m of the 6 m), stalled halfway up the ramp, and half of it stopped at the stairs-down edge;
-    # on flat ground it walked 4.2-5.8 m. Standing at a riser never falls, so survival promoted it.
+    # Terrain curriculum: "distance" (legged_gym's), "survival" (no fall) or "progress" (got past the
+    # tile's feature; the cpu preset's). Why progress: docs/training_recipe.md, terrain curriculum.
     level_rule: str = "survival"
     # Share of the robots on each terrain type (terrain.types order; None: equal shares). Robots keep
     # their type for the whole run, so the shares say where the policy gets its practice.

@@ -53,10 +53,8 @@ class NavConfig:
         num_envs=128, amp=False, residual_reference=True, terrain=TerrainConfig(types=NAV_TERRAIN_TYPES, levels=3)))
     goal_ahead: tuple[float, float] = (4.5, 6.5)  # m along the tile
     goal_lateral: float = 1.0  # m, half-range
-    # On tiles that end on a raised landing the goal is drawn on it instead: the tile scene's own goal
-    # +- this along x (the landing is 2 m long). With goal_ahead's 4.5-6.5 m, nine in ten level-1 stairs-up
-    # goals lay past the landing's end, so "stairs up" meant climbing and then stepping off a 25 cm drop:
-    # the composite teacher reached 12.5 % of them, though it falls on 1 % of level-1 flights up.
+    # On tiles that end on a raised landing the goal is drawn on it, +- this along x (the landing is 2 m long),
+    # not past its far drop (docs/training_recipe.md, landing goals).
     landing_goal_x: float = 0.5
     spawn_yaw: float = math.pi  # rad, half-range of the initial heading (the paper: random headings)
     guidance_every: int = 5  # DWA at 10 Hz
@@ -64,40 +62,26 @@ class NavConfig:
     scan_noise_m: float = 0.02  # per-point height noise of the student's scan
     scan_bias_m: float = 0.03  # per-episode height offset (elevation-map drift)
     collision_margin_m: float = 0.15  # base centre closer than this to an obstacle footprint = collision
-    # The guidance stops the teacher 0.4 m from the goal, inside the paper's 0.5 m reach radius (its goal
-    # reward; the runtime's goal_tolerance_m), not at the sandbox's 0.2 m: a student that passed 0.3 m
-    # from the goal was labelled to walk on, circled the goal and never learnt to stop there.
-    # A 3 s horizon (the 3 m sensing range at 1 m/s) and 0.15 m of V_a margin: with 2 s and 0.05 m the
-    # composite teacher arrived in 73 % of level-1 detours (27 % timed out in front of the wall's
-    # local minimum), with these in 94 %; level-1 obstacle fields stayed at 83-84 % (64 robots each).
+    # The guidance stops 0.4 m from the goal, inside the 0.5 m reach radius, and looks 3 s ahead with a
+    # 0.15 m margin (docs/training_recipe.md, navigation guidance).
     dwa: DWAConfig = field(default_factory=lambda: DWAConfig(control_dt=0.1, goal_tolerance=0.4, horizon=3.0,
                                                              safety_margin=0.15))
     # Waypoints down the shortest path when the line to the goal is blocked (training.route); None, the
-    # default, is the paper's DWA aimed straight at the goal. Routed, the composite teacher walks round a
-    # wall centred across that line (the default course's wall and post alone: 14 of 16 training-env
-    # runs, plain DWA 6, orbiting in front of it), but 360 DAgger rounds on routed labels left the student
-    # worse on level-1 detours (61 % arrived against 81 % on plain labels, 64 robots each): it stays an
-    # option until a student learns from it.
+    # default, is the paper's DWA aimed at the goal (docs/training_recipe.md, routing).
     route: RouteConfig | None = None
-    # Each episode's difficulty level: "curriculum" moves a robot up a level after a success and down
-    # after a failure (the terrain grid's geography); "uniform" draws it afresh at every reset. Under the
-    # curriculum a student that succeeds in under half its episodes stays at level 0 (mean level 0.07
-    # over Stage 2 from the 1090-round student), so Stage 1's dataset never held a step over 2 cm.
+    # Each episode's level: "curriculum" (up after a success, down after a failure) or "uniform" (drawn at
+    # every reset); docs/training_recipe.md, student levels.
     levels: str = "curriculum"
     rewards: NavRewardConfig = field(default_factory=NavRewardConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # ablation (paper 4.1) "w/o nav. guidance": the command is the robot's current (v, omega), not DWA's
     navigation_guidance: bool = True
-    # Halts: in this share of episodes the goal moves, at a uniform time from halt_after_s on, to where the
-    # robot stands, with the budget a goal that near gets: the runtime's halt (ControlLoop.halt, on a
-    # teleop cancel or a spent budget), so the student learns to stop from a walk. A student that never saw
-    # one fell in 3 of 10 lockstep halts, and in 10 of 10 when STAND came straight from the walk.
+    # Halts: in this share of episodes the goal moves to where the robot stands, as the runtime's halt does,
+    # from halt_after_s on, so the student learns to stop from a walk (docs/training_recipe.md, halts).
     halt_fraction: float = 0.15
     halt_after_s: float = 1.0
-    # Extra seconds on each goal's budget (the contract's rule), drawn uniformly from this range per episode:
-    # a student that saw only the rule paced itself by it, and through the lockstep rig it detoured reliably
-    # only with 16 s more than the rule gave it. Drawn, it sees slack and hurry alike, so the runtime can give
-    # the rule again (extra_time_budget_s 0). (0, 0): the rule alone, as the paper's evaluation uses.
+    # Extra seconds on each goal's budget (the contract's rule), drawn per episode from this range, so the
+    # student sees slack and hurry alike; (0, 0) is the paper's rule (docs/training_recipe.md, budgets).
     extra_budget_s: tuple[float, float] = (0.0, 0.0)
 
     def validate(self) -> None:

@@ -30,15 +30,8 @@ PRESETS: dict[str, dict] = {
         "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
     },
     "cpu": {
-        # from iteration 1101 twice the robots on stairs and 1.5x on slope down and the beam: at 1100 the
-        # teacher fell on 59 / 89 % of straight level-2 flights up / down, and on no flat or slope-up tile
-        # from iteration 1301 four in ten walking commands go straight (|wz| <= 0.2): the composite teacher
-        # fell on 87.5 % of level-1 flights up, where the guidance walks at the stairs head on
-        # from iteration 1841 stairs down are pyramids (TerrainConfig.pyramid_stairs); from 1931 the terrain
-        # level follows getting past the features (level_rule "progress", see EnvConfig; its demotion of
-        # robots sent straight at a feature that did not get past it from 2291); from 2411 walking commands
-        # hold their heading (CommandConfig.heading_gain): teacher 2400 turned away at the risers; from 2451
-        # stairs up and slope up are hills (TerrainConfig.hills) and a fall past the goal no longer demotes
+        # the terrain shares, straight commands, pyramids, the progress curriculum, heading hold and hills each
+        # answer a measured failure: docs/training_recipe.md, the cpu teacher preset
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True, hills=True),
                     amp=True, residual_reference=True,
                     rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),

@@ -27,25 +27,11 @@ class TerrainConfig:
     # Obstacle and detour tile (level l, row t) is laid out with seed obstacle_seed + l * len(types) + t:
     # every such row of a grid is a different layout, and evaluation draws from a seed range of its own.
     obstacle_seed: int = 0
-    # Stairs-down tiles as pyramids (flights down every side of the start platform), not one flight ahead
-    # of a platform with drops behind and beside it. Teacher 1840 under the one-flight tiles: 28 of its 33
-    # level-1 falls were robots turning off the platform's edges, and the survival curriculum, demoting
-    # every fall, kept 87 % of the stairs-down robots at levels 0-1 (their flights 2-5 cm) for it.
+    # Stairs-down tiles as pyramids (flights down every side of the start platform): robots turning off a
+    # one-flight platform's edges were most of the falls (docs/training_recipe.md, pyramid stairs).
     pyramid_stairs: bool = False
-    # Stairs up and slope up as hills: the way goes down again past the landing (a stepped pyramid, a ramp
-    # down), where the landing used to end at a drop of the full rise. A robot walking on past the goal
-    # fell there: the progress curriculum demoted it for its success, and PPO learnt that climbing ends in
-    # a fall. Teacher 2430 kept 84 % of its slope-up robots at level 0 and 76 % of its stairs-up ones at 0-1.
-    # Both slopes are hills of one convex frustum (sim_hw.scenes.Frustum), which falls away beside the ramp
-    # and the landing too. Slope down's start platform is its top: a robot that walked down the previous
-    # level's tile and on met the back of the platform, a wall of the full rise (teacher 2950, sent straight
-    # down level-1 ramps at up to 1 m/s for 10 s, fell there in 6 of 40 episodes), and 17 of teacher 3320's
-    # 25 level-2 falls under turning commands were off the platform's sides while it was a ridge (a box ramp
-    # behind, drops beside). Slope up's box hill still had drops beside its ramp and 1 m landing: 2-5 of
-    # the 3-6 level-2 falls of teachers 3700-3900 there were off them. The slope-down hill's back begins
-    # 3.5 m behind its start, in the last metres of the tile before: that tile's goal lies a metre up it.
-    # The sides fall over 1.35 m, steeper than the front at a level's angle (15.5 deg beside an 8.5 deg
-    # front at level 2 of 5), as much as a 4 m tile holds beside a 1.2 m top.
+    # Stairs up and both slopes as hills that go down again past the landing, so walking on past the goal
+    # is not a fall off a drop (docs/training_recipe.md, hills).
     hills: bool = False
 
     def validate(self) -> None:
