@@ -182,9 +182,22 @@ def home_qpos(robot: RobotDescription = ROBOT, xy: tuple[float, float] = (0.0, 0
     return np.concatenate([[xy[0], xy[1], ground_z + height], quat, robot.default_q])
 
 
+WORLD_ASSETS = """    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.36 0.40" rgb2="0.26 0.29 0.33" width="512" height="512"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance="0.05"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.6 0.75 0.9" rgb2="0.15 0.2 0.3" width="256" height="256"/>"""
+
+
+def world_geoms(floor_size: float = 30.0) -> str:
+    """The sun and the floor (its contype/conaffinity pair with the robot's feet: the physics' contacts)."""
+    return f"""    <light name="sun" pos="0 0 6" dir="0.3 0.2 -1" directional="true" diffuse="0.7 0.7 0.7"/>
+    <geom name="floor" type="plane" size="{floor_size:g} {floor_size:g} 0.1" material="grid" contype="1" conaffinity="2" group="0" friction="{FLOOR_FRICTION}"/>"""
+
+
 def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, actuators: ActuatorKind = "motor",
-               timestep: float = 0.001, floor_size: float = 30.0, offscreen: tuple[int, int] = (1280, 720)) -> str:
-    """The complete MJCF text: robot, floor, optional scene geoms, sensors, actuators, home keyframe."""
+               timestep: float = 0.001, floor_size: float = 30.0, offscreen: tuple[int, int] = (1280, 720),
+               world: bool = True) -> str:
+    """The complete MJCF text: robot, floor, optional scene geoms, sensors, actuators, home keyframe.
+    ``world=False``: the robot alone (no floor, light or sky), for a scene file to include."""
     if actuators not in ("motor", "position"):
         raise ValueError(f"actuators must be 'motor' or 'position', not {actuators!r}")
     if not (0.0 < timestep <= 0.01):
@@ -205,15 +218,12 @@ def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, ac
   <size memory="20M"/>
   <visual><global offwidth="{offscreen[0]}" offheight="{offscreen[1]}"/><quality shadowsize="4096"/></visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.36 0.40" rgb2="0.26 0.29 0.33" width="512" height="512"/>
-    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance="0.05"/>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.6 0.75 0.9" rgb2="0.15 0.2 0.3" width="256" height="256"/>
+{WORLD_ASSETS if world else ""}
 {scene_assets}
   </asset>
 {_defaults(robot)}
   <worldbody>
-    <light name="sun" pos="0 0 6" dir="0.3 0.2 -1" directional="true" diffuse="0.7 0.7 0.7"/>
-    <geom name="floor" type="plane" size="{floor_size:g} {floor_size:g} 0.1" material="grid" contype="1" conaffinity="2" group="0" friction="{FLOOR_FRICTION}"/>
+{world_geoms(floor_size) if world else ""}
 {scene_geoms}
     <body name="base_link" childclass="kuavo" pos="{_f(*key[:3])}" quat="{_f(*key[3:7])}">
       <freejoint name="floating_base"/>
