@@ -368,4 +368,7 @@ def kuavo_4pro() -> RobotDescription:
 
 ROBOT = kuavo_4pro()
 NUM_JOINTS = ROBOT.num_joints
+# the policy's joints: the first ones of the order (legs, arms); the rest (the head) are PD-held
+NUM_POLICY_JOINTS = sum(j.policy for j in ROBOT.joints)
+assert all(j.policy for j in ROBOT.joints[:NUM_POLICY_JOINTS]), "policy joints must lead the joint order"
 JOINT_NAMES = ROBOT.joint_names

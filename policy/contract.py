@@ -28,12 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.robot import ROBOT, RobotDescription
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT, RobotDescription
 from perception.depth import DepthTransform
 from perception.height_scan import HeightScanGrid
 
 CONTRACT_VERSION = 2  # 2: the gait clock
-NUM_POLICY_JOINTS = 26
 _OWN_FIELDS = frozenset({"kp", "kd"})  # per-policy fields, bounded by check_robot instead of compared
 
 
@@ -79,6 +78,11 @@ class PolicyContract:
     budget_margin_s: float = 4.0
     gait_period_s: float = 0.8  # one gait cycle (two steps) of the teacher's reference gait
     quaternion: str = "wxyz"  # MuJoCo convention, everywhere
+
+    def __post_init__(self) -> None:
+        # ``assemble`` writes one frame of proprioception: a stacked history would leave its tail unset
+        if self.history != 1:
+            raise ValueError(f"history {self.history!r}: observation history stacking is not implemented (1 only)")
 
     @property
     def proprio_size(self) -> int:

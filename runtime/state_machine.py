@@ -14,10 +14,10 @@ from enum import Enum
 import numpy as np
 
 from drivers.joint_bus import JointCommand
+from drivers.robot import NUM_POLICY_JOINTS as NUM_POLICY
 from drivers.robot import ROBOT, RobotDescription
 from runtime.config import RuntimeConfig
 
-NUM_POLICY = 26
 NO_POLICY = "no trained policy armed (none installed, or --stand-only): STAND only"
 LATCHED = "DAMP is latched ({}): send 'reset' with the robot still, then 'stand'"
 

@@ -25,12 +25,12 @@ from torch import nn
 from tensordict import TensorDict
 
 from drivers.kinematics import standing_base_pose
-from drivers.robot import ROBOT
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
 
-NUM_JOINTS = 26
+NUM_JOINTS = NUM_POLICY_JOINTS
 JOINT_VEL_SCALE = 0.05  # ~10 rad/s swing velocities -> ~0.5, the size of the position deviations
 ANG_VEL_SCALE = 0.25
 HEIGHT_SCALE = 5.0  # a 0.1 m height change -> 0.5

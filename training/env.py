@@ -27,7 +27,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from drivers.robot import ROBOT
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from policy.contract import DEFAULT_CONTRACT
 from perception.height_scan import HeightScanGrid
 from sim_hw.mjcf import build_mjcf, home_qpos
@@ -36,7 +36,7 @@ from training.reference_gait import ReferenceGait
 from training.rewards import REWARD_TERMS, RewardConfig
 from training.terrain import TerrainConfig, TerrainGrid
 
-NUM_ACTIONS = 26
+NUM_ACTIONS = NUM_POLICY_JOINTS
 LEGS = slice(0, 12)
 ARMS = slice(12, 26)
 

@@ -26,7 +26,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from drivers import wire
-from drivers.robot import ROBOT
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from policy.export import LoadedPolicy, load_policy
 from sim_hw.mjcf import home_qpos
 from training.composite_teacher import TeacherCheckpoint, load_teacher
@@ -61,7 +61,7 @@ def difficulty(level: int) -> float:
 
 def gain_blend_of(policy: LoadedPolicy) -> float:
     """The hold/policy gain blend the policy's contract gains correspond to (legs, where they differ)."""
-    kp, lo, hi = np.asarray(policy.contract.kp), ROBOT.kp[:26], ROBOT.hold_kp[:26]
+    kp, lo, hi = np.asarray(policy.contract.kp), ROBOT.kp[:NUM_POLICY_JOINTS], ROBOT.hold_kp[:NUM_POLICY_JOINTS]
     legs = np.abs(hi - lo) > 1e-9
     return float(np.clip(np.mean((kp[legs] - lo[legs]) / (hi[legs] - lo[legs])), 0.0, 1.0))
 
@@ -150,7 +150,7 @@ def rollout(act: Actor, env: KuavoNavEnv, steps: int | None = None) -> tuple[lis
             od[t] = env.terrain.scene.distance_to_obstacles(xy[t, :, 0], xy[t, :, 1])
             fall[t] = terminated & ~env.collided
             coll[t] = terminated & env.collided
-            qdd[t] = np.where(live[:, None], env.qdd[:, :26], 0.0)
+            qdd[t] = np.where(live[:, None], env.qdd[:, :NUM_POLICY_JOINTS], 0.0)
             ended_at[live & d] = t + 1
             done |= d
             if done.all() and steps is None:

@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.robot import ROBOT
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from training.rewards import REWARD_TERMS, RewardConfig
 
 if TYPE_CHECKING:
     from training.nav_env import KuavoNavEnv
 
 CORRECT_DIRECTION = np.radians(105.0)
-STANDING_Q = ROBOT.default_q[:26]
+STANDING_Q = ROBOT.default_q[:NUM_POLICY_JOINTS]
 
 
 def _bearing_error(e: "KuavoNavEnv") -> np.ndarray:
@@ -64,7 +64,7 @@ def _heading(e, _t):
 
 def _standing_posture(e, _t):
     at_goal = _final(e, 1.0) & (e.goal_distance() < 0.5)
-    return at_goal * np.abs(e.q[:, :26] - STANDING_Q).sum(1)
+    return at_goal * np.abs(e.q[:, :NUM_POLICY_JOINTS] - STANDING_Q).sum(1)
 
 
 def _agile_speed(e, _t):

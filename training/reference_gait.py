@@ -18,11 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.kinematics import link_frames, standing_base_pose
-from drivers.robot import ROBOT, RobotDescription
+from drivers.robot import NUM_POLICY_JOINTS, ROBOT, RobotDescription
 
 GRAVITY = 9.81
 SIDES = ("l", "r")
-NUM_POLICY_JOINTS = 26
 
 
 def rotation(axis: int, angle: np.ndarray) -> np.ndarray:

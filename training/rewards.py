@@ -20,10 +20,12 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from drivers.robot import NUM_POLICY_JOINTS
+
 if TYPE_CHECKING:
     from training.env import KuavoLocoEnv
 
-N = 26
+N = NUM_POLICY_JOINTS
 
 
 def _tracking_lin_vel(e: "KuavoLocoEnv", _t) -> np.ndarray:
