@@ -622,7 +622,7 @@ class Run:
             if scene.obstacles():
                 summary["min_obstacle_distance_m"] = round(float(scene.distance_to_obstacles(traj[:, 1], traj[:, 2]).min()), 3)
             plot_trajectory(scene, traj, out / "trajectory.png", parse_goal(self.args.goal))
-        loop.stats.histogram_png(str(out / "jitter.png"))
+        loop.stats.histogram_png(str(out / "jitter.png"), simulated=getattr(self.clock, "simulated", False))
         (out / "events.json").write_text(json.dumps(self.events, indent=1, default=str))
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
         print(f"run folder: {out} ({self.stop_reason})")

@@ -57,13 +57,25 @@ class TickStats:
                 "send_ms": pct(self._col(3), 1e3), "sensor_to_command_ms": pct(self._col(4)),
                 "input_age_ms": {"joint_state": pct(self._col(5)), "imu": pct(self._col(6))}}
 
-    def histogram_png(self, path: str) -> str:
+    def histogram_png(self, path: str, simulated: bool = False) -> str:
+        """The wake-up lateness histogram; on a simulated clock (lockstep) a note instead, since a tick
+        there wakes exactly on time by construction and its lateness measures nothing."""
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         late = self.lateness_ms()
         fig, ax = plt.subplots(figsize=(7, 3.5))
+        if simulated:
+            ax.text(0.5, 0.5, "simulated clock (lockstep rig): tick lateness is not a measurement\n"
+                    "time a run on the wall clock (--rig robot or desktop) for jitter", ha="center", va="center",
+                    transform=ax.transAxes)
+            ax.set_axis_off()
+            ax.set_title(f"control loop: {self.n} ticks on simulated time")
+            fig.tight_layout()
+            fig.savefig(path, dpi=110)
+            plt.close(fig)
+            return path
         if len(late):
             ax.hist(late, bins=80, color="#3b6ea8")
             ax.axvline(np.percentile(late, 99), color="#c0392b", ls="--", label=f"p99 {np.percentile(late, 99):.3f} ms")
