@@ -26,6 +26,7 @@ test: setup
 bench: setup
 	$(PY) bench/sim_hw.py
 	$(PY) bench/runtime_jitter.py --seconds 60
+	$(PY) bench/teleop_flood.py --out runs/bench_flood
 
 clean:
 	rm -rf $(VENV) runs

@@ -69,7 +69,10 @@ def main() -> None:
     ap.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--inprocess", action="store_true", help="run the emulator in a thread of this process")
+    ap.add_argument("--quick", action="store_true", help="one rate for half a second: the code path in seconds")
     args = ap.parse_args()
+    if args.quick:
+        args.rates, args.seconds = [250.0], 0.5
     n = len(ROBOT.joints_on("can"))
     where = "in-process thread" if args.inprocess else "subprocess"
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())

@@ -57,7 +57,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--calls", type=int, default=20)
     parser.add_argument("--obstacles", type=int, default=12)
+    parser.add_argument("--quick", action="store_true", help="3 calls on 4 obstacles: the code path in seconds")
     args = parser.parse_args()
+    if args.quick:
+        args.calls, args.obstacles = 3, 4
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     cfg = DWAConfig()

@@ -37,12 +37,16 @@ def main() -> None:
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds for the goal (default: the runtime's, 30 s for 5 m)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_hil_detours"))
+    p.add_argument("--quick", action="store_true", help="one layout for 3 s of simulated time: the code path in seconds")
     a = p.parse_args()
+    if a.quick:
+        a.layouts = 1
+    duration = "3" if a.quick else "40"
     rows = []
     for k in range(a.layouts):
         params, out = layout(a.level, k), a.out / f"layout_{k}"
         s = run_sim(["--rig", "lockstep", "--scene", "detour", "--seed", str(k), "--scene-params", json.dumps(params),
-                     "--goal", "5,0,0", "--duration", "40"], out, a.policy, a.time_budget)
+                     "--goal", "5,0,0", "--duration", duration], out, a.policy, a.time_budget)
         row = {"layout": k, "params": params, "arrived": bool(s["goal_reached"]), "fell": bool(s["fell"]),
                "time_to_goal_s": s["time_to_goal_s"], "time_budget_s": s["time_budget_s"],
                "min_obstacle_distance_m": s["min_obstacle_distance_m"], "stop_reason": s["stop_reason"]}

@@ -20,8 +20,8 @@ from _hil import run_sim  # bench/ is the script's directory; _hil puts the repo
 RIGS = ("desktop", "lockstep")
 
 
-def one_run(rig: str, scene: str, goal: str, out: Path, policy: str | None) -> dict:
-    s = run_sim(["--rig", rig, "--scene", scene, "--goal", goal, "--duration", "40"], out, policy)
+def one_run(rig: str, scene: str, goal: str, out: Path, policy: str | None, duration: float = 40.0) -> dict:
+    s = run_sim(["--rig", rig, "--scene", scene, "--goal", goal, "--duration", str(duration)], out, policy)
     emu = s.get("emulator") or {}
     ls = s.get("lockstep") or {}
     return {"rig": rig, "arrived": bool(s["goal_reached"]), "fell": bool(s["fell"]), "time_to_goal_s": s["time_to_goal_s"],
@@ -37,11 +37,14 @@ def main() -> None:
     p.add_argument("--goal", default="5,0,0")
     p.add_argument("--policy", default=None, help="exported student (default: the shipped one)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_hil"))
+    p.add_argument("--quick", action="store_true", help="one run per rig for 3 s: the code path in seconds")
     a = p.parse_args()
+    if a.quick:
+        a.runs = 1
     results = {rig: [] for rig in RIGS}
     for i in range(a.runs):  # interleaved, so both rigs see the same machine load
         for rig in RIGS:
-            r = one_run(rig, a.scene, a.goal, a.out / f"{rig}_{i}", a.policy)
+            r = one_run(rig, a.scene, a.goal, a.out / f"{rig}_{i}", a.policy, 3.0 if a.quick else 40.0)
             results[rig].append(r)
             print(f"{rig:8s} run {i}: {'arrived' if r['arrived'] else 'FELL' if r['fell'] else 'no arrival'}"
                   f" ({r['stop_reason']}), s2c p99 {r['s2c_p99_ms']} ms, emulator late steps {r['emulator_late_steps']}",

@@ -30,13 +30,17 @@ def main() -> None:
     p.add_argument("--policy", default=None, help="exported student (default: the shipped one)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds for the goal (default: the runtime's)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_hil_seeds"))
+    p.add_argument("--quick", action="store_true", help="one scene and seed for 3 s of simulated time: the code path in seconds")
     a = p.parse_args()
+    if a.quick:
+        a.scenes, a.seeds = "detour", "0"
+    duration = "3" if a.quick else "45"
     seeds = [int(s) for s in a.seeds.split(",")]
     rows, summary = [], {}
     for scene in a.scenes.split(","):
         goal = ",".join(f"{v:g}" for v in build_scene(scene, seed=0).goal)
         for seed in seeds:
-            s = run_sim(["--rig", "lockstep", "--scene", scene, "--goal", goal, "--duration", "45", "--seed", str(seed)],
+            s = run_sim(["--rig", "lockstep", "--scene", scene, "--goal", goal, "--duration", duration, "--seed", str(seed)],
                         a.out / f"{scene}_{seed}", a.policy, a.time_budget)
             rows.append({"scene": scene, "goal": goal, "seed": seed, **{k: s[k] for k in KEYS}})
             r = rows[-1]

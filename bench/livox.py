@@ -168,8 +168,11 @@ def _idle_tick_ns(model: mujoco.MjModel, data: mujoco.MjData, port: int) -> floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=2.0, help="duration of each throughput run")
+    ap.add_argument("--quick", action="store_true", help="short runs: the code path in seconds")
     args = ap.parse_args()
-    bench_decode(5000)
+    if args.quick:
+        args.seconds = 0.3
+    bench_decode(500 if args.quick else 5000)
     bench_receiver(args.seconds)
     bench_emulator(args.seconds)
 

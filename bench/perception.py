@@ -372,12 +372,16 @@ def main() -> None:
     parser.add_argument("--voxels", default=str(OdometryConfig.voxel_size), help="comma-separated voxel sizes, m")
     parser.add_argument("--point-rate", type=float, default=NATIVE_POINT_RATE, help="emulated pts/s")
     parser.add_argument("--no-udp", action="store_true", help="skip the real-time UDP segment")
+    parser.add_argument("--quick", action="store_true", help="a tenth of a lap at a tenth of the points, no UDP segment or elevation sites: seconds")
     args = parser.parse_args()
+    if args.quick:
+        args.laps, args.no_udp, args.point_rate = 0.1, True, NATIVE_POINT_RATE / 10
     voxels = [float(v) for v in args.voxels.split(",")]
     result = {"odometry": bench_odometry(args.laps, voxels, args.point_rate)}
     if not args.no_udp:
         result["udp"] = bench_udp(3.0, voxels[0])
-    result["elevation"] = bench_elevation(voxels[0], args.point_rate)
+    if not args.quick:  # several sites, a scene build and a map each: the odometry above covers the code path
+        result["elevation"] = bench_elevation(voxels[0], args.point_rate)
     print(json.dumps(result))
 
 

@@ -56,7 +56,10 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("runs/bench_jitter"))
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON (e.g. with rt_priority)")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth")
+    p.add_argument("--quick", action="store_true", help="3 s and 200 inference calls: the code path in seconds")
     args = p.parse_args()
+    if args.quick:
+        args.seconds = 3.0
     modes = ["process", "inline"] if args.odometry == "lidar" else [None]
     results = {}
     for mode in modes:
@@ -80,7 +83,7 @@ def main() -> None:
     if len(modes) == 2:
         a, b = results["inline"]["lateness_ms"]["p99"], results["process"]["lateness_ms"]["p99"]
         print(f"tick lateness p99, inline / own process: {a:.3f} / {b:.3f} ms = {a / max(b, 1e-6):.1f}x")
-    inf = inference_ms()
+    inf = inference_ms(200 if args.quick else 2000)
     print(f"policy inference ms (exported student path, 1 thread): p50 {inf['p50']:.3f}  p99 {inf['p99']:.3f}")
     print(json.dumps({**results, "inference_ms": inf}))
 

@@ -94,7 +94,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--scene", default="course")
+    p.add_argument("--quick", action="store_true", help="one second: the code path in seconds")
     args = p.parse_args()
+    if args.quick:
+        args.seconds = 1.0
     step = raw_step_us(args.scene)
     print(f"raw mj_step ({args.scene}, 1 ms, standing robot): {step:.1f} us  (= {1e3 / step:.1f}x real time bare)")
     r = emulator_rtf(args.scene, args.seconds)

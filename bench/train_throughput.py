@@ -38,7 +38,10 @@ def main() -> None:
     p.add_argument("--envs", type=int, default=PRESETS["cpu"]["env"]["num_envs"])
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--student-envs", type=int, default=STUDENT_PRESETS["cpu"]["envs"])
+    p.add_argument("--quick", action="store_true", help="16 robots for 3 steps: the code path in seconds")
     args = p.parse_args()
+    if args.quick:
+        args.envs, args.steps, args.student_envs = 16, 3, 8
     torch.set_num_threads(1)
     cfg = env_config("cpu")
     cfg.num_envs = args.envs
