@@ -57,6 +57,8 @@ def main() -> None:
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON (e.g. with rt_priority)")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth")
     p.add_argument("--quick", action="store_true", help="3 s and 200 inference calls: the code path in seconds")
+    p.add_argument("--hog", type=int, default=None, metavar="CPU",
+                   help="run a busy process pinned to this CPU during the run (other work on the robot computer)")
     args = p.parse_args()
     if args.quick:
         args.seconds = 3.0
@@ -68,7 +70,15 @@ def main() -> None:
                "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
         if mode is not None:
             cmd += ["--odometry", "lidar", "--perception", mode]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        hog = None
+        if args.hog is not None:
+            hog = subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, [{args.hog}])\nwhile True: pass"])
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
         if proc.returncode != 0:
             sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
         s = json.loads((out / "summary.json").read_text())
@@ -77,8 +87,12 @@ def main() -> None:
         print(f"{label}ticks {s['ticks']} over {args.seconds:g} s, overruns {s['overruns']}  (goal: 0)")
         print(f"{label}tick lateness ms: p50 {late['p50']:.3f}  p99 {late['p99']:.3f}  max {late['max']:.3f}  (goal: p99 < 1 ms)")
         print(f"{label}sensor-to-command ms: p50 {s2c['p50']:.2f}  p99 {s2c['p99']:.2f}")
+        send = s["send_ms"]
+        print(f"{label}send ms: p50 {send['p50']:.3f}  p99 {send['p99']:.3f}  max {send['max']:.3f}  (goal: p99 < 1 ms); "
+              f"real-time settings {s.get('realtime')}" + (f"; CPU hog on CPU {args.hog}" if args.hog is not None else ""))
         results[mode or "default"] = {"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late,
-                                      "sensor_to_command_ms": s2c, "realtime": s.get("realtime"),
+                                      "sensor_to_command_ms": s2c, "send_ms": send, "realtime": s.get("realtime"),
+                                      "hog_cpu": args.hog,
                                       "jitter_png": str(out / "jitter.png")}
     if len(modes) == 2:
         a, b = results["inline"]["lateness_ms"]["p99"], results["process"]["lateness_ms"]["p99"]
