@@ -6,7 +6,7 @@ navigation guidance's (v, omega), trained in Stage 1 against DWA's command (the 
 teacher walks by) and fed, detached, into the action MLP with the features. The student thus has the
 composite teacher's factorisation pi_lt(DWA(o), o): without it, behaviour cloning of 26 joint actions
 weighed the small yaw component of the labels little next to the gait, and the student walked straight
-to a wall and turned only on contact (session 8's HIL detours, 6 of 16 arrived).
+to a wall and turned only on contact (6 of 16 held-out HIL detours arrived; docs/experiment_record.md).
 
 Plain ``torch.nn`` so it scripts to TorchScript as is; ``forward(proprio, height_scan, depth)``
 is the signature the exporter, loader and runtime use.
