@@ -27,8 +27,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers import wire  # noqa: E402
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request, wait_for_queryable  # noqa: E402
+from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, wait_for_queryable  # noqa: E402
 from runtime.roles import role_key  # noqa: E402
+from runtime.sim_link import start_emulator  # noqa: E402
 from runtime.teleop_cli import query  # noqa: E402
 
 PREFIX = "flood"
@@ -165,21 +166,13 @@ def run(argv: list[str] | None = None) -> dict:
         args.rounds, args.requests, args.mb_rounds = 2, 400, 1
 
     tmp = Path(tempfile.mkdtemp(prefix="teleop_flood_"))
-    emu_ep, teleop_ep = loopback_endpoint(free_port()), loopback_endpoint(free_port())
-    emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--endpoint", emu_ep, "--prefix", PREFIX,
-                            "--harness", "--quiet", "--motor-timeout-ms", "600" if args.rig == "desktop" else "100"])
+    teleop_ep = loopback_endpoint(free_port())
+    # the emulator child, waited for as guidewalk-run waits for its own (harness on, dies with this process)
+    link = start_emulator("flat", 0, 0.0, PREFIX, extra_args=[
+        "--motor-timeout-ms", "600" if args.rig == "desktop" else "100"], wait_s=60.0)
+    emu_ep, emu_session, keys = link.endpoint, link.session, link.keys
     run = None
     try:
-        emu_session = open_session(connect=[emu_ep])
-        keys = Keys(PREFIX)
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                request(emu_session, keys.sim_control, {"op": "ping"}, timeout_s=1.0)
-                break
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise
         run = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--sim", "--connect", emu_ep, "--prefix", PREFIX,
                                 "--rig", args.rig, "--stand-only", "--no-status", "--teleop-endpoint", teleop_ep,
                                 "--duration", "3600", "--out", str(tmp / "run")], stdout=subprocess.DEVNULL,
@@ -192,7 +185,7 @@ def run(argv: list[str] | None = None) -> dict:
         kinds = ["quiet"] + ["requests"] * args.rounds + ["mb"] * args.mb_rounds  # quiet: the baseline
         for i, kind in enumerate(kinds):
             _wait_state(operator, "STAND", 30)
-            request(emu_session, keys.sim_control, {"op": "engage_harness"}, timeout_s=5.0)
+            link.control("engage_harness")
             time.sleep(0.5)
             before = _status(operator)
             count = {"requests": args.requests, "mb": 20, "quiet": 0}[kind]
@@ -235,8 +228,7 @@ def run(argv: list[str] | None = None) -> dict:
                 run.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 run.kill()
-        emu.terminate()
-        emu.wait(timeout=10)
+        link.close()
     summary = json.loads((tmp / "run" / "summary.json").read_text())
     flooded = [r for r in rows if r["kind"] != "quiet"]
     lat = np.array([r["estop_to_damp_ms"] for r in flooded if r["estop_to_damp_ms"] is not None])
