@@ -67,9 +67,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         f"{DESKTOP_RIG_MOTOR_TIMEOUT_MS:g} ms); or lockstep: the runtime on the emulator's simulated "
                         "time, one control period per step, the robot's watchdogs, repeatable (zenoh bus and "
                         "ground-truth odometry only)")
-    p.add_argument("--bus", choices=("zenoh", "can"), default="zenoh",
-                   help="joint transport: zenoh for all joints, or the robot's topology (arms 2-7 and head on "
-                        "emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for EtherCAT)")
+    p.add_argument("--bus", choices=("zenoh", "can", "leju"), default="zenoh",
+                   help="joint transport: zenoh for all joints; can: the robot's direct topology (arms 2-7 and head "
+                        "on emulated CAN via socketcand, legs and shoulder pitch on the zenoh link standing in for "
+                        "EtherCAT); leju: all joints and the IMU through the emulated Leju hardware node (CycloneDDS "
+                        "on loopback), as on the robot")
+    p.add_argument("--dds-domain", type=int, default=None,
+                   help="with --bus leju: the DDS domain (default: a free one; loopback only)")
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth",
                    help="pose source in --sim: the emulator's ground truth, or the full exteroception path "
@@ -247,6 +251,8 @@ class Run:
 
         args = self.args
         extra = ["--can-port", "0"] if args.bus == "can" else []
+        if args.bus == "leju":
+            extra += ["--leju-dds", "--dds-domain", str(self.dds_domain)]
         if args.rig == "lockstep":
             extra.append("--lockstep")
         motor_timeout_ms = args.motor_timeout_ms
@@ -280,7 +286,8 @@ class Run:
         link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra,
                               tls=tls_files(args.tls_ca, args.tls_key, args.tls_cert))
         self.link = link
-        bus, imu = self.joint_bus(link), ZenohImu(link.session, link.keys)
+        bus, imu = self.joint_bus(link)
+        imu = imu or ZenohImu(link.session, link.keys)
         gt = ZenohGroundTruthPose(link.session, link.keys)
         self.gt = gt
         parts = [bus, imu, gt]
@@ -325,11 +332,28 @@ class Run:
         for close in self.closers:
             close()
 
+    @cached_property
+    def dds_domain(self) -> int:
+        """--sim's DDS domain for ``--bus leju``: the one asked for, or a free one on this host."""
+        from drivers.leju.domain import free_domain_id
+
+        return self.args.dds_domain if self.args.dds_domain is not None else free_domain_id()
+
     def joint_bus(self, link):
+        """The joint bus for --sim, and its IMU when the bus brings one (else None: the zenoh IMU)."""
         from drivers.zenoh_bus import ZenohJointBus
 
         if self.args.bus == "zenoh":
-            return ZenohJointBus(link.session, link.keys)
+            return ZenohJointBus(link.session, link.keys), None
+        if self.args.bus == "leju":
+            from drivers.leju.bus import LejuBusConfig
+            from drivers.leju.domain import DdsConfig
+            from runtime.robot_io import open_leju
+
+            bus, imu = open_leju(LejuBusConfig(DdsConfig(self.dds_domain).validate(loopback_only=True),
+                                               ready_timeout_s=self.cfg.io.leju.ready_timeout_s))
+            self.event("joint_bus", {"leju": list(bus.joint_indices), "dds_domain": self.dds_domain})
+            return bus, imu
         from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
         from drivers.joint_bus import CompositeJointBus
 
@@ -340,7 +364,7 @@ class Run:
                                            rate_hz=self.cfg.can_rate_hz))
         ethercat = ZenohJointBus(link.session, link.keys, joint_indices=ROBOT.joints_on("ethercat"))
         self.event("joint_bus", {"can": list(can_bus.joint_indices), "ethercat_via_zenoh": list(ethercat.joint_indices)})
-        return CompositeJointBus([ethercat, can_bus])
+        return CompositeJointBus([ethercat, can_bus]), None
 
     def start_teleop(self, loop: ControlLoop, keys):
         from runtime.config import teleop_tls
@@ -428,6 +452,12 @@ class Run:
         self.event("lockstep", {"inputs": sorted(inputs), "dt_ms": self.lockstep.dt_ns / 1e6})
 
     def preflight(self, bus, imu, runner, pose) -> None:
+        wait_ready = getattr(bus, "wait_ready", None)  # a bus behind a hardware node that must say it is ready
+        if wait_ready is not None:
+            refusal = wait_ready()
+            self.event("hardware_ready", {"ready": refusal is None, "reason": refusal})
+            if refusal is not None:
+                raise SystemExit(f"guidewalk-run: refusing to arm: {refusal} after {bus.cfg.ready_timeout_s:g} s")
         deadline = time.monotonic() + 5.0
         while (bus.latest() is None or imu.latest() is None) and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -645,7 +675,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg = with_desktop_rig(cfg)
         if args.rig == "lockstep" and (args.bus != "zenoh" or args.odometry != "groundtruth"):
             raise ValueError("--rig lockstep runs the zenoh bus and ground-truth odometry only: the CAN motors "
-                             "(socketcand) and the LiDAR chain run on the wall clock")
+                             "(socketcand), the Leju hardware node (DDS) and the LiDAR chain run on the wall clock")
+        if args.dds_domain is not None:
+            if args.bus != "leju":
+                raise ValueError("--dds-domain is for --bus leju")
+            from drivers.leju.domain import DdsConfig
+
+            DdsConfig(args.dds_domain).validate(loopback_only=True)
         parse_goal(args.goal)
         if args.sim:
             from runtime.sim_link import scene_params
@@ -673,8 +709,9 @@ def main(argv: list[str] | None = None) -> int:
         # a process-wide FIFO would put every thread (zenoh, recorder, teleop) at the control loop's priority
         config = args.config.resolve() if args.config else Path("/etc/guidewalk/runtime.json")
         affinity = " ".join(map(str, cfg.cpu_affinity)) if cfg.cpu_affinity else None
+        guard = ["guidewalk-guard.service"] if cfg.io.joint_bus == "leju" else None  # the node holds a dead runtime's command
         print(render_unit(exec_start=f"{sys.executable} -m runtime.cli --config {config} --out %S/guidewalk/run --no-status",
-                          user=SERVICE_USER, fifo_priority=None, cpu_affinity=affinity))
+                          user=SERVICE_USER, fifo_priority=None, cpu_affinity=affinity, wants=guard))
         return 0
     # a thread that wants the GIL waits up to the switch interval for a busy holder: 5 ms by default, a
     # quarter of a tick; 1 ms bounds what the teleop, recorder and subscriber threads cost the control

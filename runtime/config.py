@@ -66,6 +66,18 @@ class TeleopConfig:
 
 
 @dataclass
+class GuardConfig:
+    """``guidewalk-guard``, the dead-man guard beside the runtime on Leju's hardware node: it damps when
+    the runtime's commands or heartbeat stop for ``bound_ms``, and yields once both have been back, and
+    the heartbeat healthy, for ``rearm_s``."""
+
+    bound_ms: float = 50.0
+    rearm_s: float = 0.5
+    rate_hz: float = 200.0  # how often it looks, and how often it repeats damping while it holds
+    rt_priority: int | None = 60  # its unit's SCHED_FIFO priority: the runtime's load must not starve it
+
+
+@dataclass
 class RuntimeConfig:
     rate_hz: float = 50.0
     spin_us: float = 1500.0  # sleep until this long before the deadline, then spin
@@ -98,6 +110,7 @@ class RuntimeConfig:
     # (systemd's StateDirectory) or, without it, the run folder
     latch_file: str | None = None
     io: RobotIOConfig = field(default_factory=RobotIOConfig)  # the robot's drivers (without --sim)
+    guard: GuardConfig = field(default_factory=GuardConfig)
 
     def validate(self) -> None:
         check_types(self, "config")
@@ -136,6 +149,8 @@ RANGES: dict[str, tuple[float, float]] = {
     "watchdogs.odometry.max_age_ms": (1.0, 5000.0), "watchdogs.elevation_map.max_age_ms": (1.0, 5000.0),
     "watchdogs.depth.max_age_ms": (1.0, 5000.0), "watchdogs.teleop_goal.max_age_ms": (1.0, 600000.0),
     "teleop.max_message_bytes": (4096, 1 << 20),
+    "io.leju.domain_id": (0, 232), "io.leju.ready_timeout_s": (0.5, 300.0),
+    "guard.bound_ms": (10.0, 500.0), "guard.rearm_s": (0.05, 10.0), "guard.rate_hz": (50.0, 1000.0), "guard.rt_priority": (1, 99),
     "io.imu_baud": (9600, 4000000), "io.lidar_point_port": (1, 65535), "io.lidar_imu_port": (1, 65535),
 }
 # The watchdogs' allowed actions (others: stop_walking or damp). Stale joints or IMU must damp.

@@ -260,11 +260,19 @@ class ControlLoop:
         finally:
             clock.detach()
 
+    def _heartbeat(self, on_time: bool) -> None:
+        """The tick's liveness beside its command, for a bus that carries one (Leju's: ``guidewalk-guard``
+        watches it). Healthy: on time and not damping for a fault."""
+        beat = getattr(self.bus, "heartbeat", None)
+        if beat is not None:
+            beat(self.sm.mode.value, on_time and self.sm.mode != Mode.DAMP)
+
     def _overrun(self, lateness: float) -> None:
         self._consecutive_overruns += 1
         self.stats.overrun(lateness)
         if self._last_cmd is not None and lateness * 1e3 > self.cfg.safety.overrun_ms:
             self._send(self._last_cmd)  # a late wake: re-send the last targets, compute nothing
+            self._heartbeat(False)
         if self._consecutive_overruns >= self.cfg.safety.overruns_to_damp and self.sm.mode != Mode.DAMP:
             self._fault(f"{self._consecutive_overruns} consecutive overruns", self.clock.now(), None)
 
@@ -390,6 +398,7 @@ class ControlLoop:
             cmd = self.safety.filter(cmd, q, self.cfg.period_s)
         # -- send
         cmd = self._send(cmd)
+        self._heartbeat(True)
         t_send = time.perf_counter()
         s2c = None if js is None else (now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
         self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c, ages["joint_state"], ages["imu"])

@@ -116,12 +116,14 @@ def render_unit(exec_start: str, user: str | None = None, fifo_priority: int | N
                 cpu_affinity: str | None = None, watchdog_s: float = 2.0, working_dir: str | None = None,
                 environment: dict[str, str] | None = None, description: str = "GuideWalk-Kuavo runtime",
                 restart_s: float = 1.0, stop_timeout_s: float = 10.0,
-                start_limit_interval_s: float = 60.0, start_limit_burst: int = 5, hardened: bool = True) -> str:
+                start_limit_interval_s: float = 60.0, start_limit_burst: int = 5, hardened: bool = True,
+                before: list[str] | None = None, wants: list[str] | None = None) -> str:
     """Text of a ``.service`` unit for the runtime.
 
     ``exec_start`` is copied verbatim (systemd expands ``%`` specifiers in it; write ``%%`` for a
     literal percent). SIGINT is the stop signal because the runtime damps the joints on SIGINT;
-    TimeoutStopSec bounds that before SIGKILL. Raises ValueError on a priority outside 1..99,
+    TimeoutStopSec bounds that before SIGKILL. ``before`` and ``wants`` order this unit against others
+    (the dead-man guard starts before the runtime, which wants it). Raises ValueError on a priority outside 1..99,
     a non-positive watchdog, or a newline in any value.
     """
     if fifo_priority is not None and not 1 <= fifo_priority <= 99:
@@ -129,14 +131,16 @@ def render_unit(exec_start: str, user: str | None = None, fifo_priority: int | N
     if watchdog_s <= 0:
         raise ValueError(f"watchdog_s must be > 0, got {watchdog_s}")
     env = environment or {}
-    for text in (exec_start, user, cpu_affinity, working_dir, description, *env, *env.values()):
+    for text in (exec_start, user, cpu_affinity, working_dir, description, *env, *env.values(),
+                 *(before or []), *(wants or [])):
         if text is not None and ("\n" in str(text) or "\r" in str(text)):
             raise ValueError(f"newline in unit value {text!r}")
     unit = [
         "[Unit]",
         f"Description={description}",
-        "After=network-online.target",
-        "Wants=network-online.target",
+        "After=network-online.target" + "".join(f" {w}" for w in wants or []),
+        "Wants=network-online.target" + "".join(f" {w}" for w in wants or []),
+        *([f"Before={' '.join(before)}"] if before else []),
         f"StartLimitIntervalSec={_ms(start_limit_interval_s)}",
         f"StartLimitBurst={start_limit_burst}",
         "",

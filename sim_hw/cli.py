@@ -37,6 +37,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--harness", action="store_true", help="start hanging in a gantry spring until released")
     p.add_argument("--can-port", type=int, default=None,
                    help="serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1:PORT (0 = any free port)")
+    p.add_argument("--leju-dds", action="store_true",
+                   help="serve every joint and the IMU as Leju's hardware node does: CycloneDDS topics /rt/joint_cmd, "
+                        "/rt/joint_state, /rt/imu_state, /rt/hardware/state|stop on loopback (zenoh keeps control, "
+                        "ground truth and the depth camera)")
+    p.add_argument("--dds-domain", type=int, default=0, help="DDS domain id of --leju-dds (loopback only)")
+    p.add_argument("--leju-never-ready", action="store_true",
+                   help="with --leju-dds: the node never reports ready_ok (a fault test)")
     p.add_argument("--endpoint", default=loopback_endpoint(DEFAULT_SIM_PORT), help="zenoh listen endpoint")
     p.add_argument("--prefix", default="guidewalk", help="zenoh key prefix")
     for name, what in (("ca", "CA certificate"), ("key", "private key"), ("cert", "certificate")):
@@ -83,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = EmulatorConfig(scene=args.scene, scene_params=scene_params, seed=args.seed, clock=args.clock, speed=args.speed,
                          motor_timeout_ms=args.motor_timeout_ms, harness=args.harness, can_port=args.can_port,
                          lidar_ports=tuple(args.lidar_ports) if args.lidar_ports else None, lidar_point_rate=args.lidar_rate,
-                         depth_camera=args.depth, xsens_pty=args.xsens_pty,
+                         depth_camera=args.depth, xsens_pty=args.xsens_pty, leju_dds=args.leju_dds,
+                         dds_domain=args.dds_domain, leju_never_ready=args.leju_never_ready,
                          state_rate_hz=args.state_rate, imu_rate_hz=args.imu_rate,
                          endpoint=args.endpoint,
                          prefix=args.prefix, faults=faults, tls=tls)

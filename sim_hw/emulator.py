@@ -37,6 +37,7 @@ from drivers.zenoh_link import (DEFAULT_SIM_PORT, Keys, TlsFiles, loopback_endpo
                                 validate_endpoint)
 from sim_hw.depth_camera import (CameraStats, DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
                                  snapshot_of)
+from drivers.leju.domain import DdsConfig
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
@@ -86,6 +87,9 @@ class EmulatorConfig:
     depth_camera: bool = False  # render the head depth camera (320x180 at 30 Hz) and publish it on zenoh
     depth: DepthCameraConfig = field(default_factory=DepthCameraConfig)  # with depth_camera
     xsens_pty: bool = False  # also stream the IMU as an Xsens MTi (MTData2 at 400 Hz) on a pseudo-terminal
+    leju_dds: bool = False  # all joints and the IMU on Leju's hardware-node interface (DDS) instead of zenoh
+    dds_domain: int = 0  # with leju_dds: the DDS domain (loopback only)
+    leju_never_ready: bool = False  # with leju_dds: the node never leaves initializing (a fault test)
     endpoint: str = loopback_endpoint(DEFAULT_SIM_PORT)
     prefix: str = "guidewalk"
     faults: Faults = field(default_factory=Faults)
@@ -107,6 +111,10 @@ class EmulatorConfig:
                 raise ValueError(f"{name} {rate} must be in (0, {1.0 / self.dt:g}]")
         if self.can_port is not None and (self.clock != "realtime" or not (0 <= self.can_port < 65536)):
             raise ValueError("CAN motors need the realtime clock and a port in [0, 65535] (0 = any free port)")
+        if self.leju_dds:
+            if self.clock != "realtime" or self.can_port is not None:
+                raise ValueError("the Leju DDS interface needs the realtime clock and drives every joint (no --can-port)")
+            DdsConfig(self.dds_domain).validate(loopback_only=True)
         if not (1.0 <= self.motor_timeout_ms <= 10000):
             raise ValueError("motor_timeout_ms must be within [1, 10000]")
         self.faults.validate()
@@ -138,8 +146,10 @@ class HardwareEmulator:
         self.cfg = cfg
         self.robot = robot
         self.keys = Keys(cfg.prefix)
+        # Leju's node holds the last command for ever (no timeout): its drives never time out here either
+        timeout_s = float("inf") if cfg.leju_dds else cfg.motor_timeout_ms / 1000.0
         self.sim = EmulatedRobot(build_scene(cfg.scene, seed=cfg.seed, **cfg.scene_params), robot, cfg.dt, cfg.seed,
-                                 cfg.motor_timeout_ms / 1000.0, harness=cfg.harness)
+                                 timeout_s, harness=cfg.harness)
         self.faults = cfg.faults
         self.stats = _Stats()
         self._rng = np.random.default_rng(cfg.seed + 7919)
@@ -179,6 +189,12 @@ class HardwareEmulator:
             from sim_hw.xsens_pty import XsensPty
 
             self.xsens = XsensPty()
+        self.leju = None
+        if cfg.leju_dds:
+            from sim_hw.leju_node import LejuNodeEmulator
+
+            self.leju = LejuNodeEmulator(robot, DdsConfig(cfg.dds_domain), never_ready=cfg.leju_never_ready)
+            self._leju_seq = itertools.count(1)
         self.can_bank = self.can_server = None
         if cfg.can_port is not None:
             from sim_hw.can_motors import CanMotorBank, SocketcandServer
@@ -208,6 +224,9 @@ class HardwareEmulator:
         self._keymap = {"state": self.keys.joint_state, "imu": self.keys.imu, "gt": self.keys.ground_truth}
         self._sub = s.declare_subscriber(self.keys.joint_cmd, self._on_command)
         self._queryable = s.declare_queryable(self.keys.sim_control, zenoh.handlers.FifoChannel(64))
+        if self.leju is not None:
+            self.leju.start()
+            log.info("Leju hardware-node interface on DDS domain %d (loopback)", self.cfg.dds_domain)
         if self.can_server is not None:
             self.can_server.start()
             log.info("CAN motors served as socketcand on 127.0.0.1:%d", self.can_server.port)
@@ -273,6 +292,10 @@ class HardwareEmulator:
             self._last_cmd_seq_received = max(self._last_cmd_seq_received, header.seq)
 
     def _schedule_command(self, header: wire.Header, msg: wire.JointCmdMsg) -> None:
+        self._schedule(header.seq, JointCommand(msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff, header.stamp_ns))
+
+    def _schedule(self, seq: int, cmd: JointCommand) -> None:
+        """Queue a command for the drives after the injected latency (lost or held back as the faults say)."""
         f = self.faults
         if f.cmd_loss and self._rng.random() < f.cmd_loss:
             self.stats.counters["cmd_lost"] += 1
@@ -281,8 +304,7 @@ class HardwareEmulator:
         if f.cmd_reorder and self._rng.random() < f.cmd_reorder:
             delay_ms += 2.0 + 3.0 * self._rng.random()  # overtaken by the next one or two commands
             self.stats.counters["cmd_reordered"] += 1
-        cmd = JointCommand(msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff, header.stamp_ns)
-        item = _Pending(self.now_ns() + int(delay_ms * 1e6), next(self._order), header.seq, header.stamp_ns, cmd)
+        item = _Pending(self.now_ns() + int(delay_ms * 1e6), next(self._order), seq, cmd.stamp_ns, cmd)
         with self._pending_lock:
             heapq.heappush(self._pending, item)
 
@@ -292,6 +314,10 @@ class HardwareEmulator:
             while self._pending and self._pending[0].due_ns <= now:
                 due.append(heapq.heappop(self._pending))
         for p in due:
+            if self.leju is not None:
+                if self.leju.state.value != "ready_ok":  # stopped or faulted meanwhile: the node drops it
+                    continue
+                self.leju.on_applied()
             if p.seq < self._applied_seq:
                 self.stats.counters["cmd_stale"] += 1  # a reordered command: drives apply what arrives
             self.sim.drives.accept(p.cmd, self.sim.time)
@@ -302,7 +328,14 @@ class HardwareEmulator:
     # --- physics and sensors ----------------------------------------------------------------
     def _tick(self) -> None:
         now = self.now_ns()
+        leju = self.leju
+        if leju is not None:
+            for _, cmd in leju.poll_commands(now):
+                self.stats.counters["cmd_received"] += 1
+                self._schedule(next(self._leju_seq), cmd)
         self._apply_due_commands(now)
+        if leju is not None:
+            self.sim.drives.override = leju.drive_override(self.sim.time, self.sim.data.qpos[7:])
         k = self._step_count + 1
         bank = self.can_bank
         if bank is not None and k % 2 == 1:  # CAN motors: 500 Hz exchange with the physics
@@ -313,11 +346,13 @@ class HardwareEmulator:
         if bank is not None and k % 2 == 0:
             d = self.sim.data
             bank.update_measurements(d.qpos[7:], d.qvel[6:], d.ctrl)
-        if k % self._every["state"] == 0:
+        if leju is not None:
+            self._leju_samples(now)
+        elif k % self._every["state"] == 0:
             s = self.sim.joint_state()
             self._emit("state", wire.JointStateMsg(s.q, s.qd, s.tau, s.damping, self._applied_seq,
                                                    self._applied_stamp, self._applied_at, self._applied_damps), now)
-        if k % self._every["imu"] == 0:
+        if leju is None and k % self._every["imu"] == 0:
             i = self.sim.imu()
             self._emit("imu", wire.ImuMsg(i.gyro, i.acc, i.quat), now)
         if self.xsens is not None and self.xsens.due(k):
@@ -331,6 +366,12 @@ class HardwareEmulator:
         if self._stepped_camera is not None:
             self._stepped_depth_frame()
         self._flush_outbox(self.now_ns())
+
+    def _leju_samples(self, now: int) -> None:
+        """The hardware node's 1 kHz joint state and IMU (and its 1 Hz state), through the sensor latency."""
+        s, i, d = self.sim.joint_state(), self.sim.imu(), self.sim.data
+        for kind, sample in self.leju.samples(self.sim.time, s.q, s.qd, d.qacc[6:], s.tau, i.gyro, i.acc, i.quat).items():
+            self._emit_sample(f"leju_{kind}", sample, now)
 
     def _stepped_depth_frame(self) -> None:
         """Lockstep: the frame due at this simulated instant, rendered here (the step waits for it)."""
@@ -364,7 +405,11 @@ class HardwareEmulator:
 
     def _emit(self, kind: str, msg: wire.Message, now: int) -> None:
         stamp = self.now_ns()  # the measurement's instant (after the step), on the emulator's clock
-        data = wire.encode(msg, self._seq[kind].next(), stamp)
+        self._emit_sample(kind, wire.encode(msg, self._seq[kind].next(), stamp), now, stamp)
+
+    def _emit_sample(self, kind: str, data: object, now: int, stamp: int | None = None) -> None:
+        """Publish ``data`` (wire bytes, or a DDS sample for a ``leju_`` kind) now or after the sensor latency."""
+        stamp = self.now_ns() if stamp is None else stamp
         lat = self.faults.sensor_latency_ms
         if lat > 0:
             heapq.heappush(self._outbox, (now + int(lat * 1e6), next(self._order), kind, stamp, data))
@@ -376,9 +421,12 @@ class HardwareEmulator:
             _, _, kind, stamp, data = heapq.heappop(self._outbox)
             self._put(kind, stamp, data)
 
-    def _put(self, kind: str, stamp: int, data: bytes) -> None:
+    def _put(self, kind: str, stamp: int, data: object) -> None:
         t0 = time.perf_counter_ns()
-        self._pub[kind].put(data)
+        if kind.startswith("leju_"):
+            self.leju.write(kind[5:], data)
+        else:
+            self._pub[kind].put(data)
         self.stats.publish_ns += time.perf_counter_ns() - t0
         self.stats.counters["published"] += 1
         self._last_stamp[kind] = stamp
@@ -478,7 +526,8 @@ class HardwareEmulator:
                    "bad_commands": dict(self._cmd_decoder.rejected), "faults": asdict(self.faults),
                    "fallen": self.sim.fallen(), "subscribed": self._subscribed(),
                    "can_port": None if self.can_server is None else self.can_server.port,
-                   "xsens_device": None if self.xsens is None else self.xsens.device}
+                   "xsens_device": None if self.xsens is None else self.xsens.device,
+                   "leju": None if self.leju is None else self.leju.report()}
             if req.get("qpos"):
                 out["qpos"] = self._on_physics_thread(lambda: self.sim.data.qpos.tolist())
             return out
@@ -519,6 +568,12 @@ class HardwareEmulator:
                     self.sim.harness.anchor = self.sim.data.qpos[:3].copy()
             self._on_physics_thread(toggle)
             return {"harness": op == "engage_harness"}
+        if op == "leju_fault":
+            if self.leju is None:
+                raise ValueError("this emulator does not serve the Leju DDS interface (--leju-dds)")
+            fields_ = {k: v for k, v in req.items() if k != "op"}
+            self._on_physics_thread(lambda: self.leju.faults.update(fields_))
+            return {"leju": self.leju.report()}
         if op in ("can_error", "can_silent", "can_bus_off", "can_clear"):
             return self._can_fault(op, req)
         raise ValueError(f"unknown op {op!r}")
@@ -574,6 +629,8 @@ class HardwareEmulator:
 
     def _reset(self, seed: int, harness: bool) -> None:
         self.sim.reset(seed, harness)
+        if self.leju is not None:
+            self.leju.reset(self.sim.time)
         self._rng = np.random.default_rng(seed + 7919)
         self._reset_queues()
 

@@ -65,6 +65,9 @@ class MotorDrives:
 
     def torque(self, q: np.ndarray, qd: np.ndarray, t: float) -> np.ndarray:
         r = self.robot
+        if self.override is not None and len(self.override[0]) == len(q):  # another transport drives them all
+            i, oq, oqd, okp, okd, off = self.override
+            return pd_torque(oq, q, oqd, qd, okp, okd, off, r.effort_limit, r.velocity_limit)
         if self.command is None or t - self.last_command_time > self.timeout_s:
             self.damping = True
             z = np.zeros_like(q)
