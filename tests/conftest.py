@@ -106,7 +106,8 @@ def client_factory() -> Iterator[Callable]:
 
 
 class Hil:
-    """The runtime's control loop against a real emulator subprocess (zenoh, or zenoh + socketcand CAN)."""
+    """The runtime's control loop against a real emulator subprocess (zenoh, zenoh + socketcand CAN, or
+    the emulated Leju hardware node on DDS)."""
 
     def __init__(self, prefix: str, bus: str = "zenoh", rig: SimRig = SimRig()):
         from drivers.joint_bus import CompositeJointBus
@@ -118,9 +119,21 @@ class Hil:
 
         self.cfg = config_from_dict(rig.config, "the HIL rig")
         extra = ["--motor-timeout-ms", str(rig.motor_timeout_ms)] + (["--can-port", "0"] if bus == "can" else [])
+        if bus == "leju":
+            from drivers.leju.domain import free_domain_id
+
+            self.dds_domain = free_domain_id()
+            extra += ["--leju-dds", "--dds-domain", str(self.dds_domain)]
         self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=extra)
         keys = self.link.keys
-        if bus == "can":
+        self.imu = None
+        if bus == "leju":
+            from drivers.leju.bus import LejuBusConfig
+            from drivers.leju.domain import DdsConfig
+            from runtime.robot_io import open_leju
+
+            self.bus, self.imu = open_leju(LejuBusConfig(DdsConfig(self.dds_domain)))
+        elif bus == "can":
             from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
 
             port = self.link.control("status")["can_port"]
@@ -130,10 +143,13 @@ class Hil:
             self.bus = CompositeJointBus([ethercat, self.can])
         else:
             self.bus = ZenohJointBus(self.link.session, keys)
-        self.imu, self.gt = ZenohImu(self.link.session, keys), ZenohGroundTruthPose(self.link.session, keys)
+        self.imu = self.imu or ZenohImu(self.link.session, keys)
+        self.gt = ZenohGroundTruthPose(self.link.session, keys)
         freeze_startup_heap()  # as guidewalk-run does: pytest's own heap must not stall the loop and CAN threads
         for p in (self.bus, self.imu, self.gt):
             p.start()
+        if bus == "leju":
+            assert self.bus.wait_ready(20) is None, self.bus.ready_refusal()
         self.events: list[tuple[str, dict]] = []
         self.loop = ControlLoop(self.cfg, self.bus, self.imu, pose=self.gt,
                                 on_event=lambda k, d: self.events.append((k, d)))

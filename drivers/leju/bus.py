@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from cyclonedds.internal import InvalidSample
@@ -200,6 +200,8 @@ class LejuJointBus:
             self._states._reject("bad_length" if "entries" in str(e) else "non_finite", e)
             self._bad_streak += 1
             self._last_bad = f"joint state dropped: {e}"
+            if self._latest is not None:  # a watchdog that finds the kept state stale says why it is
+                self._latest = replace(self._latest, source=f"leju, {self._last_bad}")
             return
         self._states.accepted += 1
         self._bad_streak = 0
