@@ -206,14 +206,12 @@ def runtime_ticks(seconds: float, out: Path) -> dict:
 
 def hil(out: Path) -> dict:
     res = {}
-    for scene, params in (("flat", None), ("detour", None)):
-        args = ["--bus", "leju", "--rig", "desktop", "--scene", scene, "--goal", "5,0,0", "--duration", "45"]
+    for scene, params in (("flat", None), ("detour", None)):  # detour: the scene's default layout
+        args = ["--bus", "leju", "--rig", "desktop", "--scene", scene, "--goal", "5,0,0", "--duration", "60",
+                "--stand-after-goal", "10"]
         s = run_sim(args + (["--scene-params", params] if params else []), out / f"hil_{scene}")
-        stood_s = None
-        if s["goal_reached"]:
-            events = json.loads((out / f"hil_{scene}" / "events.json").read_text())
-            reached = next(ev["t"] for ev in events if ev["kind"] == "goal_reached")
-            stood_s = round(events[-1]["t"] - reached, 2) if s["final_state"] == "STAND" else 0.0
+        events = json.loads((out / f"hil_{scene}" / "events.json").read_text())
+        stood_s = next((ev["seconds"] for ev in events if ev["kind"] == "stood_after_goal"), None)
         res[scene] = {"goal_reached": s["goal_reached"], "time_to_goal_s": s["time_to_goal_s"], "fell": s["fell"],
                       "final_state": s["final_state"], "stood_after_goal_s": stood_s, "faults": s["faults"],
                       "overruns": s["overruns"], "lateness_ms": s["lateness_ms"], "joint_bus": s["joint_bus"],

@@ -51,6 +51,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--goal", metavar="X,Y,YAW", help="walk to this goal once standing (odometry frame)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")
+    p.add_argument("--stand-after-goal", type=float, default=0.0, metavar="S",
+                   help="at the goal, stand S seconds before the run ends (a HIL check that it stays up)")
     p.add_argument("--policy", type=Path, default=None, help=f"exported student (default {DEFAULT_POLICY.name} if installed)")
     p.add_argument("--stand-only", action="store_true",
                    help="load no policy, never WALK (bring-up, and HIL of the safety chain)")
@@ -477,7 +479,7 @@ class Run:
         for sig in (signal.SIGINT, signal.SIGTERM):
             aio.add_signal_handler(sig, lambda s=sig: (setattr(self, "stop_reason", s.name), stop.set()))
         harness_released = walk_requested = False
-        stand_since = None
+        stand_since = reached_at = None
         k = 0
         while not stop.is_set():
             st = loop.state
@@ -517,8 +519,11 @@ class Run:
                 elif len(self.trajectory) % 20 == 0:  # logs and pipes: one line every 2 s
                     print(self.status_line(loop), flush=True)
             if st.goal_reached and st.mode == Mode.STAND.value:
-                self.stop_reason = "goal reached"
-                break
+                reached_at = reached_at or now
+                if now - reached_at >= args.stand_after_goal:
+                    self.stop_reason = "goal reached"
+                    self.event("stood_after_goal", {"seconds": round(now - reached_at, 3)})
+                    break
             if st.fell:
                 self.stop_reason = "fall"
                 break
@@ -689,6 +694,8 @@ def main(argv: list[str] | None = None) -> int:
             scene_params(args.scene, args.seed, args.scene_params)
         if args.stand_only and (args.policy is not None or args.goal is not None):
             raise ValueError("--stand-only excludes --policy and --goal")
+        if not 0.0 <= args.stand_after_goal <= 600.0:
+            raise ValueError("--stand-after-goal must be within [0, 600] s")
         if args.connect is not None:
             from drivers.zenoh_link import tls_files, validate_endpoint
 

@@ -191,9 +191,15 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
     from perception.depth import DepthTransform
 
     if cfg.depth == "orbbec":
+        from drivers.depth_source import DepthSourceUnavailable
         from drivers.orbbec import OrbbecDepthSource
 
-        depth = OrbbecDepthSource(DepthTransform())
+        try:
+            depth = OrbbecDepthSource(DepthTransform())
+        except DepthSourceUnavailable as e:
+            for close in closers:
+                close()
+            raise SystemExit(f"guidewalk-run: io.depth 'orbbec': {e}") from None
     else:
         from drivers.depth_source import ZenohDepthSource
 

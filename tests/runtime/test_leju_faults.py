@@ -94,3 +94,17 @@ def test_a_node_that_never_gets_ready_is_refused_with_the_reason(tmp_path):
     assert proc.returncode != 0
     assert "refusing to arm: Leju's hardware node reports 'initializing', not 'ready_ok' after 3 s" in proc.stderr, \
         proc.stderr[-1500:]
+
+
+def test_a_hardware_stop_makes_the_node_go_limp_and_the_runtime_damps(leju_hil, wait_for):
+    from drivers.leju import messages as m
+
+    h = leju_hil
+    stop = h.bus.endpoints.writer(m.TOPIC_HARDWARE_STOP, m.StringData, reliable=True)
+    time.sleep(0.5)  # the node's reader matched
+    sec, nsec = m.header_now()
+    stop.write(m.StringData(sec, nsec, ""))  # publishStopRobot(): an empty string with the current time
+    wait_for(lambda: h.link.control("status")["leju"]["state"] == "stopped", 3, "the node stopped")
+    wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 5, "DAMP after the stop")
+    faults = " | ".join(h.loop.state.faults)
+    assert "'stopped'" in faults or "stale input: joint_state" in faults, faults

@@ -28,9 +28,11 @@ def _free_udp_ports(n: int) -> list[int]:
     return ports
 
 
-def test_default_robot_config_refuses_naming_the_ethercat_joints(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--out", str(tmp_path / "run"), "--no-status"],
-                          capture_output=True, text=True, timeout=60)
+def test_direct_buses_without_ethercat_refuse_naming_the_ethercat_joints(tmp_path):
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"io": {"joint_bus": "direct", "imu": "xsens"}}))
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(path), "--out", str(tmp_path / "run"),
+                           "--no-status"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "no EtherCAT backend exists" in proc.stderr and "leg_l1_joint" in proc.stderr and "zarm_r1_joint" in proc.stderr
 
@@ -42,6 +44,13 @@ def test_default_robot_config_refuses_naming_the_ethercat_joints(tmp_path):
     ({"can_channels": [{"name": "can0", "interface": "socketcan", "channel": "can0", "bitrate": "1M"}]}, "bit rate"),
     ({"lidar_point_port": 0}, r"io.lidar_point_port = 0 is outside \[1, 65535\]"),
     ({"gpu": True}, "unknown keys"),
+    ({"joint_bus": "ethercat"}, "io.joint_bus must be one of"),
+    ({"imu": "xsens"}, "the hardware node owns the IMU's serial port"),
+    ({"joint_bus": "direct"}, "io.imu 'leju' reads the hardware node's IMU"),
+    ({"leju": {"domain_id": 300}}, r"io.leju.domain_id = 300 is outside \[0, 232\]"),
+    ({"leju": {"interface": "eth0; reboot"}}, "DDS interface must be an address or an interface name"),
+    ({"leju": {"peers": ["robot.local"]}}, "must be an IP address"),
+    ({"leju": {"ready_timeout_s": 0}}, r"io.leju.ready_timeout_s = 0 is outside"),
 ])
 def test_bad_io_config_is_rejected_with_the_key(tmp_path, io, match):
     path = tmp_path / "cfg.json"
@@ -68,7 +77,7 @@ def test_robot_path_stands_against_the_emulator(tmp_path, sim_rig):
         # the emulator, the perception service, the runtime and pytest share 2 cores here: the rig's slack
         # (conftest.SimRig) for stale inputs, overruns and motor timeouts. No depth frames are served: only
         # WALK needs them, and rendering would take a core
-        cfg = {**sim_rig.config, "io": {"can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
+        cfg = {**sim_rig.config, "io": {"joint_bus": "direct", "can_channels": [{"name": "can0", "interface": "socketcand", "channel": "can0",
                                         "options": {"host": "127.0.0.1", "port": status["can_port"], "tcp_tune": True}}],
                       "ethercat": "zenoh", "imu": "xsens", "imu_device": status["xsens_device"],
                       "lidar_host": "127.0.0.1", "lidar_point_port": point_port, "lidar_imu_port": imu_port,
