@@ -18,6 +18,7 @@ def run_sim(args: list[str], out: Path, policy: str | None = None, time_budget: 
         cmd += ["--policy", policy]
     if time_budget is not None:
         cmd += ["--time-budget", str(time_budget)]
+    (out / "latch.json").unlink(missing_ok=True)  # an earlier run's fault would boot this one latched in DAMP
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     if not (out / "summary.json").exists():
         raise RuntimeError(f"{' '.join(args)}: no summary: {proc.stderr[-1500:]}")

@@ -176,8 +176,7 @@ def publish_cost(n: int) -> dict:
     payload = sample.serialize()
     time.sleep(0.5)
     out = {}
-    for name, fn in (("dds_write", lambda: writer.write(sample)), ("serialize_fast", sample.serialize),
-                     ("serialize_generic", lambda: IdlStruct.serialize(sample)), ("zenoh_put", lambda: pub.put(payload))):
+    for name, fn in (("dds_write", lambda: writer.write(sample)), ("zenoh_put", lambda: pub.put(payload))):
         ts = []
         for _ in range(n):
             t0 = time.perf_counter_ns()
@@ -185,6 +184,14 @@ def publish_cost(n: int) -> dict:
             ts.append((time.perf_counter_ns() - t0) / 1e3)
             time.sleep(0.001)  # at a control loop's pace, not a hot loop's
         out[name] = _pct(ts)
+    for name, fn in (("serialize_fast", sample.serialize), ("serialize_generic", lambda: IdlStruct.serialize(sample))):
+        ts = []  # CPU work alone: back to back, best of 5 rounds of n/5 (the machine is shared)
+        for _ in range(5):
+            t0 = time.perf_counter_ns()
+            for _ in range(max(n // 5, 1)):
+                fn()
+            ts.append((time.perf_counter_ns() - t0) / 1e3 / max(n // 5, 1))
+        out[name] = {"p50": round(float(min(ts)), 2)}
     sub.undeclare()
     a.close()
     b.close()
@@ -193,12 +200,14 @@ def publish_cost(n: int) -> dict:
     return out
 
 
-def runtime_ticks(seconds: float, out: Path) -> dict:
+def runtime_ticks(seconds: float, out: Path, buses: tuple[str, ...] = ("zenoh", "leju")) -> dict:
     res = {}
-    for bus in ("zenoh", "leju"):
+    for bus in buses:
         s = run_sim(["--bus", bus, "--scene", "flat", "--stand-only", "--duration", str(seconds)], out / f"runtime_{bus}")
         res[bus] = {k: s[k] for k in ("ticks", "overruns", "lateness_ms", "send_ms", "sensor_to_command_ms")}
         res[bus]["faults"] = s["faults"]
+    if "zenoh" not in res:
+        return res
     res["lateness_p99_leju_over_zenoh"] = round(res["leju"]["lateness_ms"]["p99"] / max(res["zenoh"]["lateness_ms"]["p99"], 1e-6), 2)
     res["send_p99_leju_over_zenoh"] = round(res["leju"]["send_ms"]["p99"] / max(res["zenoh"]["send_ms"]["p99"], 1e-6), 2)
     return res
@@ -239,13 +248,14 @@ def main() -> None:
           f"(zenoh put of the same bytes p50 {pc['zenoh_put']['p50']:.1f}: {pc['dds_over_zenoh_p50']}x); serialise p50 "
           f"{pc['serialize_fast']['p50']:.1f} packed by hand, {pc['serialize_generic']['p50']:.1f} by cyclonedds "
           f"({pc['generic_over_fast_p50']}x)")
-    ticks = runtime_ticks(max(seconds, 6.0), args.out)
-    for bus in ("zenoh", "leju"):
+    ticks = runtime_ticks(3.0, args.out, ("leju",)) if args.quick else runtime_ticks(seconds, args.out)
+    for bus in [b for b in ("zenoh", "leju") if b in ticks]:
         t = ticks[bus]
         print(f"runtime [{bus}]: ticks {t['ticks']}, overruns {t['overruns']}, lateness ms p50 {t['lateness_ms']['p50']:.3f} "
               f"p99 {t['lateness_ms']['p99']:.3f} max {t['lateness_ms']['max']:.3f}; send ms p50 {t['send_ms']['p50']:.3f} "
               f"p99 {t['send_ms']['p99']:.3f}; sensor-to-command p99 {t['sensor_to_command_ms']['p99']:.2f}")
-    print(f"leju / zenoh: tick lateness p99 {ticks['lateness_p99_leju_over_zenoh']}x, send p99 {ticks['send_p99_leju_over_zenoh']}x")
+    if "zenoh" in ticks:
+            print(f"leju / zenoh: tick lateness p99 {ticks['lateness_p99_leju_over_zenoh']}x, send p99 {ticks['send_p99_leju_over_zenoh']}x")
     result = {"round_trip": rt, "publish_cost_us": pc, "runtime": ticks}
     if args.hil and not args.quick:
         result["hil"] = hil(args.out)

@@ -6,7 +6,9 @@ emulator -> command sent) and, separately, policy inference p50/p99 of the expor
 the runtime itself only runs inference in WALK, which needs a trained policy.
 With ``--odometry lidar`` it runs the full exteroception path twice, the LiDAR chain inline in the
 runtime process and in its own process (the default), and prints both with their p99 ratio.
-Run: python bench/runtime_jitter.py [--seconds 60] [--odometry lidar]
+With ``--bus all`` it runs once per joint bus (zenoh, CAN over socketcand + zenoh, the Leju hardware node
+over DDS) and prints each one's sensor-to-command latency beside the others.
+Run: python bench/runtime_jitter.py [--seconds 60] [--odometry lidar] [--bus all]
 """
 from __future__ import annotations
 
@@ -57,17 +59,23 @@ def main() -> None:
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON (e.g. with rt_priority)")
     p.add_argument("--odometry", choices=("groundtruth", "lidar"), default="groundtruth")
     p.add_argument("--quick", action="store_true", help="3 s and 200 inference calls: the code path in seconds")
+    p.add_argument("--bus", choices=("zenoh", "can", "leju", "all"), default="zenoh",
+                   help="the joint bus of the runs (all: one run per bus)")
     p.add_argument("--hog", type=int, default=None, metavar="CPU",
                    help="run a busy process pinned to this CPU during the run (other work on the robot computer)")
     args = p.parse_args()
     if args.quick:
         args.seconds = 3.0
+    buses = ("zenoh", "can", "leju") if args.bus == "all" else (args.bus,)
+    if args.bus == "all" and args.odometry == "lidar":
+        sys.exit("--bus all runs ground-truth odometry (one run per bus)")
     modes = ["process", "inline"] if args.odometry == "lidar" else [None]
+    runs = [(bus, None) for bus in buses] if len(buses) > 1 else [(buses[0], mode) for mode in modes]
     results = {}
-    for mode in modes:
-        out = args.out if mode is None else args.out / mode
+    for bus, mode in runs:
+        out = args.out if mode is None and len(buses) == 1 else args.out / (mode or bus)
         cmd = [sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", str(args.seconds),
-               "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
+               "--bus", bus, "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
         if mode is not None:
             cmd += ["--odometry", "lidar", "--perception", mode]
         hog = None
@@ -83,18 +91,21 @@ def main() -> None:
             sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
         s = json.loads((out / "summary.json").read_text())
         late, s2c = s["lateness_ms"], s["sensor_to_command_ms"]
-        label = "" if mode is None else f"[perception {mode}] "
+        label = f"[perception {mode}] " if mode is not None else (f"[{bus} bus] " if len(buses) > 1 else "")
         print(f"{label}ticks {s['ticks']} over {args.seconds:g} s, overruns {s['overruns']}  (goal: 0)")
         print(f"{label}tick lateness ms: p50 {late['p50']:.3f}  p99 {late['p99']:.3f}  max {late['max']:.3f}  (goal: p99 < 1 ms)")
         print(f"{label}sensor-to-command ms: p50 {s2c['p50']:.2f}  p99 {s2c['p99']:.2f}")
         send = s["send_ms"]
         print(f"{label}send ms: p50 {send['p50']:.3f}  p99 {send['p99']:.3f}  max {send['max']:.3f}  (goal: p99 < 1 ms); "
               f"real-time settings {s.get('realtime')}" + (f"; CPU hog on CPU {args.hog}" if args.hog is not None else ""))
-        results[mode or "default"] = {"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late,
+        results[mode or (bus if len(buses) > 1 else "default")] = {"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late,
                                       "sensor_to_command_ms": s2c, "send_ms": send, "realtime": s.get("realtime"),
                                       "hog_cpu": args.hog,
                                       "jitter_png": str(out / "jitter.png")}
-    if len(modes) == 2:
+    if len(buses) > 1:
+        print("sensor-to-command p99 ms by bus: " + ", ".join(
+            f"{b} {results[b]['sensor_to_command_ms']['p99']:.2f}" for b in buses))
+    if len(runs) == 2 and len(buses) == 1 and len(modes) == 2:
         a, b = results["inline"]["lateness_ms"]["p99"], results["process"]["lateness_ms"]["p99"]
         print(f"tick lateness p99, inline / own process: {a:.3f} / {b:.3f} ms = {a / max(b, 1e-6):.1f}x")
     inf = inference_ms(200 if args.quick else 2000)

@@ -73,7 +73,7 @@ class GuardConfig:
 
     bound_ms: float = 50.0
     rearm_s: float = 0.5
-    rate_hz: float = 200.0  # how often it looks, and how often it repeats damping while it holds
+    rate_hz: float = 500.0  # how often it looks (the trip comes at most 2 ms after the bound), and repeats damping
     rt_priority: int | None = 60  # its unit's SCHED_FIFO priority: the runtime's load must not starve it
 
 

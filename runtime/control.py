@@ -436,15 +436,15 @@ class ControlLoop:
                                          "speed_m_s": speed if measured else None, "turn_rad_s": turn if measured else None})
                 self.sm.request("stand", t, js.q, goal.halt)
                 return None
-        elif dist < self.cfg.goal_tolerance_m:
-            self.state.goal_reached = True
-            self.state.time_to_goal_s = t - goal.t_set
-            self.on_event("goal_reached", {"distance": dist, "time_s": t - goal.t_set})
-            self.set_goal(None)
-            self.sm.request("stand", t, js.q, "goal reached")
-            return None
-        elif halt is not None or time_left < -self.cfg.budget_grace_s:
-            if halt is None:
+        elif dist < self.cfg.goal_tolerance_m or halt is not None or time_left < -self.cfg.budget_grace_s:
+            # at the goal as at a spent budget or a cancel: the policy stops the robot where it is, then STAND.
+            # Switching to the PD hold at walking speed, mid-stride, can topple it (seen at a goal on flat)
+            if dist < self.cfg.goal_tolerance_m and halt is None:
+                halt = "goal reached"
+                self.state.goal_reached = True
+                self.state.time_to_goal_s = t - goal.t_set
+                self.on_event("goal_reached", {"distance": dist, "time_s": t - goal.t_set})
+            elif halt is None:
                 halt = "time budget exhausted"
                 self.on_event("goal_timeout", {"distance": dist, "budget_s": goal.budget_s})
             # the budget a goal this near gets (time left, as the policy sees it, as at any new goal)

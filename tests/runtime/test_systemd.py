@@ -221,3 +221,30 @@ def test_the_printed_unit_is_sandboxed_scores_medium_or_better_and_takes_the_con
     m = re.search(r"Overall exposure level for guidewalk.service: ([0-9.]+)", r.stdout + r.stderr)
     assert m, r.stdout[-500:] + r.stderr[-500:]
     assert float(m.group(1)) <= 5.0, r.stdout
+
+
+def test_the_guard_has_its_own_unit_started_before_the_runtime_which_wants_it(tmp_path: Path) -> None:
+    cfg = tmp_path / "runtime.json"
+    cfg.write_text('{"guard": {"rt_priority": 70}}')
+    guard = subprocess.run([sys.executable, "-m", "runtime.guard", "--config", str(cfg), "--print-service"],
+                           capture_output=True, text=True, timeout=60)
+    assert guard.returncode == 0, guard.stderr
+    lines = guard.stdout.splitlines()
+    for line in ("Type=notify", "Before=guidewalk.service", "CPUSchedulingPolicy=fifo", "CPUSchedulingPriority=70",
+                 "User=guidewalk", "Restart=on-failure", "WatchdogSec=1000ms", "NoNewPrivileges=yes"):
+        assert line in lines, line
+    assert f"-m runtime.guard --config {cfg.resolve()}" in guard.stdout
+    runtime = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(cfg), "--print-service"],
+                             capture_output=True, text=True, timeout=60)
+    assert "After=network-online.target guidewalk-guard.service" in runtime.stdout.splitlines()
+    assert "Wants=network-online.target guidewalk-guard.service" in runtime.stdout.splitlines()
+    direct = tmp_path / "direct.json"
+    direct.write_text('{"io": {"joint_bus": "direct", "imu": "xsens"}}')
+    runtime = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(direct), "--print-service"],
+                             capture_output=True, text=True, timeout=60)
+    assert "guidewalk-guard" not in runtime.stdout  # no hardware node holding commands: no guard needed
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"guard": {"bound_ms": 5000}}')
+    proc = subprocess.run([sys.executable, "-m", "runtime.guard", "--config", str(bad), "--print-service"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "guard.bound_ms = 5000 is outside [10, 500]" in proc.stderr, proc.stderr
