@@ -470,7 +470,9 @@ class Run:
                   "odometry_source": pose.label}
         self.event("preflight", checks)
         if not (checks["joint_state"] and checks["imu"] and checks["joint_count"]):
-            raise SystemExit(f"guidewalk-run: preflight failed: {checks}")
+            health = bus.health()  # e.g. joint states dropped for their array length: say so
+            why = "" if health.ok else f" ({health.reason})"
+            raise SystemExit(f"guidewalk-run: preflight failed{why}: {checks}")
 
     async def supervise(self, loop: ControlLoop, goal: tuple[float, float, float] | None) -> int:
         args = self.args

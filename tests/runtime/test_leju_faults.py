@@ -74,26 +74,41 @@ def test_hardware_error_while_standing_damps_and_names_it(leju_hil, wait_for):
     assert node["state"] == "error" and node["commands"]["rejected"].get("not_ready", 0) > 0, node
 
 
-def test_a_node_that_never_gets_ready_is_refused_with_the_reason(tmp_path):
+def _start_against(tmp_path, *emulator_flags: str, fault: dict | None = None) -> subprocess.CompletedProcess:
+    """``guidewalk-run --sim --bus leju --stand-only`` against an emulator started with ``emulator_flags``
+    (and ``fault`` injected before the runtime starts)."""
     from drivers.leju.domain import free_domain_id
-    from drivers.zenoh_link import free_port, loopback_endpoint
+    from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
 
     domain, endpoint = free_domain_id(), loopback_endpoint(free_port())
     emu = subprocess.Popen([sys.executable, "-m", "sim_hw.cli", "--scene", "flat", "--harness", "--endpoint", endpoint,
-                            "--leju-dds", "--dds-domain", str(domain), "--leju-never-ready", "--quiet"],
+                            "--leju-dds", "--dds-domain", str(domain), "--quiet", *emulator_flags],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
+        if fault is not None:
+            with open_session(connect=[endpoint]) as s:
+                request(s, Keys().sim_control, {"op": "leju_fault", **fault}, timeout_s=30.0)
         cfg = tmp_path / "cfg.json"
         cfg.write_text(json.dumps({"io": {"leju": {"ready_timeout_s": 3.0}}}))
-        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--connect", endpoint, "--bus", "leju",
+        return subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--connect", endpoint, "--bus", "leju",
                                "--dds-domain", str(domain), "--config", str(cfg), "--stand-only", "--duration", "20",
                                "--out", str(tmp_path / "run"), "--no-status"], capture_output=True, text=True, timeout=90)
     finally:
         emu.terminate()
         emu.wait(timeout=10)
+
+
+def test_a_node_that_never_gets_ready_is_refused_with_the_reason(tmp_path):
+    proc = _start_against(tmp_path, "--leju-never-ready")
     assert proc.returncode != 0
     assert "refusing to arm: Leju's hardware node reports 'initializing', not 'ready_ok' after 3 s" in proc.stderr, \
         proc.stderr[-1500:]
+
+
+def test_joint_states_of_the_wrong_length_refuse_the_start_and_say_so(tmp_path):
+    proc = _start_against(tmp_path, fault={"state_length": 27})
+    assert proc.returncode != 0
+    assert "preflight failed" in proc.stderr and "q has 27 entries, expected 28" in proc.stderr, proc.stderr[-1500:]
 
 
 def test_a_hardware_stop_makes_the_node_go_limp_and_the_runtime_damps(leju_hil, wait_for):
