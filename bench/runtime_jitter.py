@@ -61,6 +61,8 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="3 s and 200 inference calls: the code path in seconds")
     p.add_argument("--bus", choices=("zenoh", "can", "leju", "all"), default="zenoh",
                    help="the joint bus of the runs (all: one run per bus)")
+    p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
+                   help="desktop: the shared-desktop watchdog slack (the CAN motors' 100 ms timeout trips on 2 busy cores)")
     p.add_argument("--hog", type=int, default=None, metavar="CPU",
                    help="run a busy process pinned to this CPU during the run (other work on the robot computer)")
     args = p.parse_args()
@@ -75,9 +77,10 @@ def main() -> None:
     for bus, mode in runs:
         out = args.out if mode is None and len(buses) == 1 else args.out / (mode or bus)
         cmd = [sys.executable, "-m", "runtime.cli", "--sim", "--scene", "flat", "--duration", str(args.seconds),
-               "--bus", bus, "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
+               "--bus", bus, "--rig", args.rig, "--out", str(out), "--no-status", *(["--config", str(args.config)] if args.config else [])]
         if mode is not None:
             cmd += ["--odometry", "lidar", "--perception", mode]
+        (out / "latch.json").unlink(missing_ok=True)  # an earlier run's fault would boot this one latched
         hog = None
         if args.hog is not None:
             hog = subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, [{args.hog}])\nwhile True: pass"])

@@ -298,10 +298,17 @@ def test_smoke_pipeline_end_to_end_exports_a_checked_student(teacher_ckpt, tmp_p
     assert logged[1]["dataset"] > logged[0]["dataset"]  # aggregated, not replaced
 
 
-def test_ablations_change_the_stages(teacher_ckpt, tmp_path):
-    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "s1", "no_stage2", nthread=1))
+@pytest.fixture(scope="module")
+def no_stage2_student(teacher_ckpt, tmp_path_factory):
+    """A smoke student without Stage 2 (trained once for the module: the ablation and the eval tests)."""
+    run = tmp_path_factory.mktemp("s1")
+    return run, train_student(StudentRun(teacher_ckpt, "smoke", run, "no_stage2", nthread=1))
+
+
+def test_ablations_change_the_stages(teacher_ckpt, no_stage2_student, tmp_path):
+    run, path = no_stage2_student
     assert load_policy(path).provenance.get("stage2_iterations") is None
-    assert not (tmp_path / "s1" / "stage2.pt").exists()
+    assert not (run / "stage2.pt").exists()
     path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "rl", "no_loco_teacher", nthread=1))
     assert load_policy(path).provenance.get("stage1_rounds") is None
     with pytest.raises(ValueError, match="unknown ablation"):
@@ -349,10 +356,10 @@ def test_bc_term_pulls_the_actor_to_the_teacher(env):
     assert all(torch.equal(a, b) for a, b in zip(head_before, alg.actor.guidance_head.parameters()))
 
 
-def test_eval_writes_table_json_and_figure(teacher_ckpt, tmp_path):
+def test_eval_writes_table_json_and_figure(no_stage2_student, tmp_path):
     from training.evaluate import evaluate
 
-    path = train_student(StudentRun(teacher_ckpt, "smoke", tmp_path / "run", "no_stage2", nthread=1))
+    _, path = no_stage2_student
     result = evaluate(path, envs=2, seed=0, level=0, out=tmp_path / "eval")
     for k in ("NSR", "PO", "flat", "beam", "joint_acc", "smoothness"):
         assert k in result
