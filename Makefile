@@ -27,6 +27,7 @@ bench: setup
 	$(PY) bench/sim_hw.py
 	$(PY) bench/runtime_jitter.py --seconds 60
 	$(PY) bench/teleop_flood.py --out runs/bench_flood
+	$(PY) bench/leju_dds.py --hil
 
 clean:
 	rm -rf $(VENV) runs

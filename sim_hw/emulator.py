@@ -37,7 +37,6 @@ from drivers.zenoh_link import (DEFAULT_SIM_PORT, Keys, TlsFiles, loopback_endpo
                                 validate_endpoint)
 from sim_hw.depth_camera import (CameraStats, DepthCameraConfig, DepthCameraThread, DepthPublisher, EmulatedDepthCamera,
                                  snapshot_of)
-from drivers.leju.domain import DdsConfig
 from sim_hw.lidar import DEFAULT_POINT_RATE
 from sim_hw.physics import EmulatedRobot
 from sim_hw.scenes import SCENE_NAMES, build_scene
@@ -112,6 +111,8 @@ class EmulatorConfig:
         if self.can_port is not None and (self.clock != "realtime" or not (0 <= self.can_port < 65536)):
             raise ValueError("CAN motors need the realtime clock and a port in [0, 65535] (0 = any free port)")
         if self.leju_dds:
+            from drivers.leju.domain import DdsConfig  # cyclonedds only for an emulator that serves DDS
+
             if self.clock != "realtime" or self.can_port is not None:
                 raise ValueError("the Leju DDS interface needs the realtime clock and drives every joint (no --can-port)")
             DdsConfig(self.dds_domain).validate(loopback_only=True)
@@ -191,6 +192,7 @@ class HardwareEmulator:
             self.xsens = XsensPty()
         self.leju = None
         if cfg.leju_dds:
+            from drivers.leju.domain import DdsConfig
             from sim_hw.leju_node import LejuNodeEmulator
 
             self.leju = LejuNodeEmulator(robot, DdsConfig(cfg.dds_domain), never_ready=cfg.leju_never_ready)
