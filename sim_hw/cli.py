@@ -33,7 +33,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--loss", type=float, default=0.0, help="command loss probability")
     p.add_argument("--reorder", type=float, default=0.0, help="command reordering probability")
     p.add_argument("--motor-timeout-ms", type=float, default=100.0,
-                   help="a motor (zenoh-driven or CAN) that hears no command this long damps")
+                   help="a motor (zenoh-driven or CAN) that hears no command this long damps; not with --leju-dds: "
+                        "Leju's node holds the last command for ever (guidewalk-guard is the timeout)")
     p.add_argument("--harness", action="store_true", help="start hanging in a gantry spring until released")
     p.add_argument("--can-port", type=int, default=None,
                    help="serve the CAN motors (arms 2-7, head) as socketcand on 127.0.0.1:PORT (0 = any free port)")
