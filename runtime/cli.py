@@ -247,61 +247,13 @@ class Run:
             await asyncio.sleep(0.005)
 
     def open_sim(self, policy):
-        """The emulator child (or --connect) and the sim-side sources; sets ``link`` and ``gt``."""
-        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu
-        from runtime.sim_link import start_emulator
+        """The emulator child (or --connect) and the sim-side sources (``runtime.sim_io``); sets ``link``,
+        ``gt``, ``perception`` and ``closers``."""
+        from runtime.sim_io import open_sim_io
 
-        args = self.args
-        extra = ["--can-port", "0"] if args.bus == "can" else []
-        if args.bus == "leju":
-            extra += ["--leju-dds", "--dds-domain", str(self.dds_domain)]
-        if args.rig == "lockstep":
-            extra.append("--lockstep")
-        motor_timeout_ms = args.motor_timeout_ms
-        if motor_timeout_ms is None and args.rig == "desktop":
-            motor_timeout_ms = DESKTOP_RIG_MOTOR_TIMEOUT_MS
-        if motor_timeout_ms is not None:
-            extra += ["--motor-timeout-ms", str(motor_timeout_ms)]
-        extero = None
-        self.perception = None
-        if args.odometry == "lidar" and args.perception == "inline":
-            from runtime.exteroception import LidarExteroception
-
-            extero = LidarExteroception()
-            extra += ["--lidar-ports", *map(str, extero.ports), "--depth"]
-        elif args.odometry == "groundtruth" and policy is not None:
-            from runtime.exteroception import GroundTruthExteroception
-
-            extero = GroundTruthExteroception(self.scene, clock=self.clock)
-            extra += ["--depth"]
-        elif args.odometry == "lidar":
-            from runtime.exteroception import RemoteExteroception
-            from runtime.perception_service import start_perception_service
-
-            self.perception = start_perception_service(args.prefix)
-            extero = RemoteExteroception(self.perception.session, self.perception.keys)
-            extra += ["--lidar-ports", *map(str, self.perception.ports), "--depth"]
-        if args.scene_params:
-            extra += ["--scene-params", args.scene_params]
-        from drivers.zenoh_link import tls_files
-
-        link = start_emulator(args.scene, args.seed, args.latency_ms, args.prefix, args.connect, extra_args=extra,
-                              tls=tls_files(args.tls_ca, args.tls_key, args.tls_cert))
-        self.link = link
-        bus, imu = self.joint_bus(link)
-        imu = imu or ZenohImu(link.session, link.keys)
-        gt = ZenohGroundTruthPose(link.session, link.keys)
-        self.gt = gt
-        parts = [bus, imu, gt]
-        if extero is not None:
-            from drivers.depth_source import ZenohDepthSource
-            from perception.depth import DepthTransform
-
-            extero.depth_source = ZenohDepthSource(link.session, link.keys, DepthTransform())
-            parts.append(extero)
-        pose_src = extero if extero is not None and extero.provides_pose else gt
-        self.closers = [link.close] + ([self.perception.close] if self.perception is not None else [])
-        return bus, imu, extero, pose_src, parts, link.keys
+        io = open_sim_io(self.args, self.cfg, self.clock, lambda: self.scene, policy, self.event)
+        self.link, self.gt, self.perception, self.closers = io.link, io.gt, io.perception, io.closers
+        return io.bus, io.imu, io.extero, io.pose_src, io.parts, io.keys
 
     @cached_property
     def scene_params(self) -> dict:
@@ -333,40 +285,6 @@ class Run:
                 log.debug("stopping %s failed", type(part).__name__, exc_info=True)
         for close in self.closers:
             close()
-
-    @cached_property
-    def dds_domain(self) -> int:
-        """--sim's DDS domain for ``--bus leju``: the one asked for, or a free one on this host."""
-        from drivers.leju.domain import free_domain_id
-
-        return self.args.dds_domain if self.args.dds_domain is not None else free_domain_id()
-
-    def joint_bus(self, link):
-        """The joint bus for --sim, and its IMU when the bus brings one (else None: the zenoh IMU)."""
-        from drivers.zenoh_bus import ZenohJointBus
-
-        if self.args.bus == "zenoh":
-            return ZenohJointBus(link.session, link.keys), None
-        if self.args.bus == "leju":
-            from drivers.leju.bus import LejuBusConfig
-            from drivers.leju.domain import DdsConfig
-            from runtime.robot_io import open_leju
-
-            bus, imu = open_leju(LejuBusConfig(DdsConfig(self.dds_domain).validate(loopback_only=True),
-                                               ready_timeout_s=self.cfg.io.leju.ready_timeout_s))
-            self.event("joint_bus", {"leju": list(bus.joint_indices), "dds_domain": self.dds_domain})
-            return bus, imu
-        from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
-        from drivers.joint_bus import CompositeJointBus
-
-        port = link.control("status").get("can_port")
-        if port is None:
-            raise SystemExit("guidewalk-run: the emulator serves no CAN motors (start it with --can-port)")
-        can_bus = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
-                                           rate_hz=self.cfg.can_rate_hz))
-        ethercat = ZenohJointBus(link.session, link.keys, joint_indices=ROBOT.joints_on("ethercat"))
-        self.event("joint_bus", {"can": list(can_bus.joint_indices), "ethercat_via_zenoh": list(ethercat.joint_indices)})
-        return CompositeJointBus([ethercat, can_bus]), None
 
     def start_teleop(self, loop: ControlLoop, keys):
         from runtime.config import teleop_tls
