@@ -64,7 +64,9 @@ def test_guard_damps_a_killed_runtime_and_yields_to_a_healthy_one(tmp_path):
         held = leju()
         assert held["damping_after_stiff_ms"] is None, held  # nothing damped it: the stiff command is held
 
-        # 2. with the guard: kill the runtime mid-walk, damping follows within the bound
+        # 2. with the guard: kill the runtime mid-walk, damping follows within the bound (the robot, which the
+        # first runtime had let out of the harness, is hung back in it and the node powered up again)
+        request(session, Keys().sim_control, {"op": "reset", "harness": True}, timeout_s=10.0)
         status_file = tmp_path / "guard.json"
         guard = subprocess.Popen([sys.executable, "-m", "runtime.guard", "--dds-domain", str(domain),
                                   "--status", str(status_file)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
