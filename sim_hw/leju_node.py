@@ -181,7 +181,7 @@ class LejuNodeEmulator:
         try:
             return [s for s in self._cmds.reader.take(N=16) if hasattr(s, "q")]
         except Exception as e:  # an undecodable sample
-            self._cmds._reject("undecodable", e)
+            self._cmds.reject("undecodable", e)
             return []
 
     def _refusal(self, s: m.JointCmd) -> str | None:

@@ -102,12 +102,13 @@ class PolledReader:
             try:
                 samples = self.reader.take(N=8)
             except Exception as e:  # a sample cyclonedds cannot deserialise
-                self._reject("undecodable", e)
+                self.reject("undecodable", e)
                 return None
         good = [s for s in samples if not isinstance(s, InvalidSample)]  # writer gone: no data in it
         return good[-1] if good else None
 
-    def _reject(self, reason: str, detail: object) -> None:
+    def reject(self, reason: str, detail: object) -> None:
+        """Count a dropped sample by reason (the first of each reason is logged)."""
         if reason not in self.rejected:
             log.warning("%s: dropped a bad sample (%s: %s); further ones are only counted", self.name, reason, detail)
         self.rejected[reason] += 1
@@ -197,7 +198,7 @@ class LejuJointBus:
             if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(tau))):
                 raise ValueError("non-finite values")
         except (ValueError, TypeError) as e:
-            self._states._reject("bad_length" if "entries" in str(e) else "non_finite", e)
+            self._states.reject("bad_length" if "entries" in str(e) else "non_finite", e)
             self._bad_streak += 1
             self._last_bad = f"joint state dropped: {e}"
             if self._latest is not None:  # a watchdog that finds the kept state stale says why it is
@@ -215,7 +216,7 @@ class LejuJointBus:
         try:
             state = m.HardwareState(sample.data)
         except ValueError:
-            self._hw._reject("unknown_state", repr(sample.data)[:40])
+            self._hw.reject("unknown_state", repr(sample.data)[:40])
             state = m.HardwareState.UNKNOWN
         self._hw.accepted += 1
         if state != self._hw_state:
@@ -227,6 +228,11 @@ class LejuJointBus:
         with self._lock:
             self._poll_state()
             return self._latest
+
+    @property
+    def rejected(self) -> Counter:
+        """Joint-state and hardware-state samples dropped, by reason."""
+        return self._states.rejected + self._hw.rejected
 
     @property
     def hardware_state(self) -> m.HardwareState | None:
@@ -317,7 +323,7 @@ class LejuImu:
                 try:
                     msg = imu_from_vendor(sample)
                 except ValueError as e:
-                    self._reader._reject("bad_imu", e)
+                    self._reader.reject("bad_imu", e)
                 else:
                     self._reader.accepted += 1
                     self._latest = (received - wall_age_ns(m.header_ns(sample)), received, msg)

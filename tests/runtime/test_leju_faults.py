@@ -60,7 +60,7 @@ def test_wrong_length_joint_states_are_counted_dropped_and_damp(leju_hil, wait_f
     h = leju_hil
     h.link.control("leju_fault", state_length=27)
     wait_for(lambda: h.loop.state.mode == Mode.DAMP.value, 3, "DAMP after malformed joint states")
-    assert h.bus._states.rejected["bad_length"] >= 3, h.bus._states.rejected
+    assert h.bus.rejected["bad_length"] >= 3, h.bus.rejected
     assert any("27 entries, expected 28" in f for f in h.loop.state.faults), h.loop.state.faults
 
 
