@@ -21,11 +21,16 @@ MAX_DOMAIN_ID = 232  # RTPS port mapping: 7400 + 250 * domain must stay below 65
 _IFACE_NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,15}$")
 
 
-def _is_loopback(address: str) -> bool:
+def _ip(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
     try:
-        return ipaddress.ip_address(address).is_loopback
+        return ipaddress.ip_address(text)
     except ValueError:
-        return address == "lo"
+        return None
+
+
+def _is_loopback(address: str) -> bool:
+    ip = _ip(address)
+    return ip.is_loopback if ip is not None else address == "lo"
 
 
 @dataclass(frozen=True)
@@ -46,10 +51,8 @@ class DdsConfig:
         if not self.peers or not all(isinstance(p, str) for p in self.peers):
             raise ValueError("DDS peers must be a non-empty list of addresses")
         for peer in self.peers:
-            try:
-                ipaddress.ip_address(peer)
-            except ValueError:
-                raise ValueError(f"DDS peer {peer!r} must be an IP address") from None
+            if _ip(peer) is None:
+                raise ValueError(f"DDS peer {peer!r} must be an IP address")
         if not 2 <= self.max_participants <= 120:
             raise ValueError("DDS max_participants must be within [2, 120]")
         if loopback_only:
@@ -59,7 +62,7 @@ class DdsConfig:
         return self
 
     def xml(self) -> str:
-        iface = (f'<NetworkInterface address="{self.interface}"/>' if _looks_like_address(self.interface)
+        iface = (f'<NetworkInterface address="{self.interface}"/>' if _ip(self.interface) is not None
                  else f'<NetworkInterface name="{self.interface}"/>')
         peers = "".join(f'<Peer Address="{p}"/>' for p in self.peers)
         return ('<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any">'
@@ -68,14 +71,6 @@ class DdsConfig:
                 f"<MaxAutoParticipantIndex>{self.max_participants - 1}</MaxAutoParticipantIndex>"
                 f"<Peers>{peers}</Peers></Discovery>"
                 "</Domain></CycloneDDS>")
-
-
-def _looks_like_address(text: str) -> bool:
-    try:
-        ipaddress.ip_address(text)
-        return True
-    except ValueError:
-        return False
 
 
 @dataclass
