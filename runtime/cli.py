@@ -86,6 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--teleop-endpoint", default=None,
                    help="zenoh endpoint the teleop server listens on (default the config's teleop.endpoint, "
                         "tcp/127.0.0.1:7451; off loopback only tls/HOST:PORT with the config's teleop TLS files)")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve a live view in Foxglove (WebSocket protocol) on ws://127.0.0.1:PORT (default 8765; "
+                        "0 picks a free port); docs/foxglove_layout.json is its layout, for a recording too")
     p.add_argument("--no-status", action="store_true", help="no live status line")
     p.add_argument("--print-service", action="store_true", help="print a systemd unit for this runtime and exit")
     return p.parse_args(argv)
@@ -137,6 +140,7 @@ class Run:
         self.goal_budget_s: float | None = None  # the --goal's time budget, once it is set
         self.operator_damped = False  # an operator's e-stop or damp: the sim run then holds the latch as the robot does
         self.teleop = None
+        self.live_view = None
 
     def event(self, kind: str, data: dict) -> None:
         self.events.append({"t": round(self.clock.now() - self.t0, 3), "kind": kind, **data})
@@ -172,7 +176,8 @@ class Run:
             raise SystemExit(f"guidewalk-run: a driver did not start: {e}") from None
         args.out.mkdir(parents=True, exist_ok=True)
         recovered = recover_torn(args.out / "flight.mcap")  # a killed run's recording, before it is overwritten
-        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz)
+        self.live_view = self.open_live_view()
+        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz, view=self.live_view)
         if recovered is not None:
             self.event("recording_recovered", {"path": str(recovered)})
         self.notifier = SdNotifier()
@@ -208,10 +213,25 @@ class Run:
             if self.lockstep is not None:
                 self.lockstep.stop()
             self.recorder.close()
+            if self.live_view is not None:
+                self.live_view.close()
             self.write_run_folder(loop)
             self.notifier.close()
             self.teleop_session.close()
             self.close_io(parts)
+
+    def open_live_view(self):
+        """The Foxglove server of ``--foxglove``, or None; a port it cannot bind stops the run before arming."""
+        if self.args.foxglove is None:
+            return None
+        from runtime.live_view import LiveView
+
+        try:
+            view = LiveView(self.args.foxglove)
+        except (ValueError, RuntimeError, OSError) as e:
+            raise SystemExit(f"guidewalk-run: --foxglove {self.args.foxglove}: {e}") from None
+        self.event("foxglove", {"url": view.url})
+        return view
 
     def open_teleop_session(self):
         """The teleop server's own zenoh session: its endpoint, mutual TLS and access control when the
@@ -573,6 +593,7 @@ class Run:
                    "seed": self.args.seed, "rig": self.args.rig if self.args.sim else None,
                    "command_latency_ms": self.args.latency_ms if self.args.sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
+                   "foxglove": None if self.live_view is None else self.live_view.stats,
                    "exteroception": self.extero_final,
                    "joint_bus": self.bus_report(loop), "emulator": self.emulator_final,
                    "lockstep": None if self.lockstep is None else self.lockstep.report()}

@@ -135,6 +135,7 @@ class ControlLoop:
         self._last_cmd: JointCommand | None = None
         self._consecutive_overruns = 0
         self._walk_started: float | None = None
+        self._seen: dict[str, np.ndarray] | None = None  # the height scan and depth the policy saw this tick
         self.required_inputs = {"joint_state", "imu"}
         self.rt_report: dict | None = None
         self._bus_unhealthy_since: float | None = None
@@ -388,6 +389,7 @@ class ControlLoop:
                 self._walk_started = wake
         # -- infer
         policy_targets = None
+        self._seen = None
         if sm.mode == Mode.WALK and self.policy is not None:
             policy_targets = self._policy_targets(js, imu, base_pos, yaw, gravity, wake)
         t_inf = time.perf_counter()
@@ -405,7 +407,11 @@ class ControlLoop:
         st = self.state
         st.mode, st.reason, st.ticks = sm.mode.value, sm.reason, st.ticks + 1
         if self.recorder is not None:
+            goal = self._goal
             self.recorder.record_tick(t=wake, state=sm.mode.value, q=q, targets=cmd.q, kp=cmd.kp,
+                                      base=None if pose is None else np.concatenate([pose[1][:3], pose[2]]),
+                                      goal=None if goal is None else (goal.x, goal.y, goal.yaw),
+                                      goal_distance=st.goal_distance, perception=self._seen,
                                       action=None if self.policy is None else self.policy.last_action,
                                       obs=None if policy_targets is None else self.policy.proprio,
                                       lateness_ms=lateness * 1e3, observe_ms=(t_obs - w_wake) * 1e3,
@@ -423,6 +429,7 @@ class ControlLoop:
         if scan is None or depth is None:
             self.sm.request("stand", t, js.q, "exteroception unavailable")
             return None
+        self._seen = {"height_scan": scan[1], "depth": depth[1]}  # what the policy saw, for the recorder
         dist = float(np.hypot(goal.x - base_pos[0], goal.y - base_pos[1]))
         self.state.goal_distance = dist
         time_left = goal.budget_s - (t - goal.t_set)

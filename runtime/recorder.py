@@ -1,7 +1,10 @@
 """Flight recorder: every control tick to an MCAP file, plus an in-memory ring dumped on faults.
 
 Encoding: JSON messages (``message_encoding="json"``) with a JSON schema, channels ``tick`` and
-``event``; ``log_time`` is wall-clock ns. JSON is ample at 50 Hz and readable by any MCAP tool.
+``event``; ``log_time`` is wall-clock ns. JSON is ample at 50 Hz and readable by any MCAP tool. Beside
+them, the Foxglove topics of ``runtime.foxglove_topics`` (transforms, joint states, base pose, goal,
+height scan, depth, state, timings, log), the same that ``guidewalk-run --foxglove`` serves live:
+the writer thread encodes each tick once and hands the messages to the live view too.
 
 The control loop pays only for a snapshot of its fields (numpy arrays -> lists, non-finite floats ->
 null, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
@@ -33,6 +36,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
+
+from runtime.foxglove_topics import event_messages, tick_messages, topic_table
 
 TICK_SCHEMA = {
     "title": "guidewalk.Tick",
@@ -73,8 +78,12 @@ class FlightRecorder:
 
     def __init__(self, path: str | Path | None, ring_seconds: float = 10.0, rate_hz: float = 50.0,
                  dump_dir: str | Path | None = None, queue_size: int = 512,
-                 max_array_len: int = 4096) -> None:
+                 max_array_len: int = 4096, view: Any | None = None, perception_every: int = 5) -> None:
+        if not isinstance(perception_every, int) or perception_every < 1:
+            raise ValueError(f"perception_every must be a positive int, got {perception_every!r}")
         self.path = None if path is None else Path(path)
+        self.view = view  # a runtime.live_view.LiveView, fed from the writer thread
+        self.perception_every = perception_every  # height scan and depth every Nth tick: 10 Hz at 50 Hz
         self.ring_seconds = float(ring_seconds)
         self.max_array_len = max_array_len
         base = self.path.parent if self.path is not None else Path(tempfile.gettempdir())
@@ -99,20 +108,30 @@ class FlightRecorder:
     def stats(self) -> dict[str, int]:
         return dict(self._stats)
 
-    def record_tick(self, **fields: Any) -> None:
-        """Snapshot one tick (``t`` defaults to monotonic seconds); cheap, never raises."""
-        self._record("tick", fields)
+    def record_tick(self, perception: dict[str, np.ndarray] | None = None, **fields: Any) -> None:
+        """Snapshot one tick (``t`` defaults to monotonic seconds); cheap, never raises.
+
+        ``perception`` (the policy's ``height_scan`` and ``depth`` arrays) is copied as arrays, not
+        JSON, and goes only to the Foxglove topics, every ``perception_every``-th tick.
+        """
+        images = None
+        if perception and self._stats["ticks"] % self.perception_every == 0:
+            try:
+                images = {k: np.array(v, dtype=np.float32) for k, v in perception.items() if v is not None}
+            except (TypeError, ValueError):
+                self._stats["unserialisable"] += 1
+        self._record("tick", fields, images)
 
     def record_event(self, kind: str, **fields: Any) -> None:
         """A state change, fault, teleop request...; kept in the ring too; never raises."""
         self._record("event", {"kind": kind, **fields})
 
-    def _record(self, channel: str, fields: dict) -> None:
+    def _record(self, channel: str, fields: dict, images: dict | None = None) -> None:
         try:
             mono = time.monotonic()
             fields.setdefault("t", mono)
             snap = self._snapshot(fields, 0)
-            item = (channel, time.time_ns(), snap)
+            item = (channel, time.time_ns(), snap, images)
             with self._lock:
                 self._stats["ticks" if channel == "tick" else "events"] += 1
                 if channel == "tick":
@@ -177,8 +196,10 @@ class FlightRecorder:
                 return
             try:
                 if item is not None:
-                    _add(self._writer, self._channels, item)
+                    messages = _add(self._writer, self._channels, item)
                     self._stats["written"] += 1
+                    if self.view is not None:
+                        self.view.publish(messages, item[1])
                 if time.monotonic() - last_flush >= _FLUSH_S:
                     self._file.flush()
                     last_flush = time.monotonic()
@@ -242,13 +263,21 @@ def _open_mcap(stream: Any) -> tuple[Writer, dict[str, int]]:
     for topic, schema in (("tick", TICK_SCHEMA), ("event", EVENT_SCHEMA)):
         sid = writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
         channels[topic] = writer.register_channel(topic, "json", sid)
+    for topic, fs in topic_table().items():
+        sid = writer.register_schema(fs.name, fs.encoding, fs.data)
+        channels[topic] = writer.register_channel(topic, fs.message_encoding, sid)
     return writer, channels
 
 
-def _add(writer: Writer, channels: dict[str, int], item: tuple) -> None:
-    channel, log_ns, snap = item
+def _add(writer: Writer, channels: dict[str, int], item: tuple) -> list:
+    """Write one tick or event and its Foxglove messages; returns those messages (for the live view)."""
+    channel, log_ns, snap, images = item
     data = json.dumps(snap, separators=(",", ":"), allow_nan=False).encode()
     writer.add_message(channels[channel], log_time=log_ns, data=data, publish_time=log_ns)
+    messages = tick_messages(snap, log_ns, images) if channel == "tick" else event_messages(snap, log_ns)
+    for topic, _, payload in messages:
+        writer.add_message(channels[topic], log_time=log_ns, data=payload, publish_time=log_ns)
+    return messages
 
 
 def is_finished(path: str | Path) -> bool:

@@ -185,7 +185,8 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path,
     policy = export_policy(net, tmp_path / "zero.pt", contract, provenance={"what": "zero-action test fixture"})
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--scene", "flat", "--policy", str(policy),
-                           "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status"],
+                           "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status",
+                           "--foxglove", "0"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
@@ -200,7 +201,17 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path,
     from mcap.reader import make_reader
 
     with open(out / "flight.mcap", "rb") as f:
-        ticks = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "tick"]
+        messages = [(ch.topic, m) for _, ch, m in make_reader(f).iter_messages()]
+    ticks = [json.loads(m.data) for topic, m in messages if topic == "tick"]
+    # the Foxglove topics, served live (--foxglove) and recorded: what the policy saw, every fifth tick
+    from runtime import foxglove_topics as ft
+
+    topics = [topic for topic, _ in messages]
+    assert s["foxglove"]["url"].startswith("ws://127.0.0.1:") and s["foxglove"]["errors"] == 0
+    assert topics.count(ft.TOPIC_TF) == topics.count(ft.TOPIC_JOINTS) == len(ticks)
+    walking = sum(t.get("obs") is not None for t in ticks)
+    assert walking > 50 and 0.15 * walking <= topics.count(ft.TOPIC_DEPTH) <= 0.25 * walking + 1
+    assert topics.count(ft.TOPIC_SCAN) == topics.count(ft.TOPIC_DEPTH) and topics.count(ft.TOPIC_GOAL) > 0
     walked = [(t["t"], t["obs"]) for t in ticks if t.get("obs") is not None]
     assert len(walked) > 50 and len(walked[0][1]) == contract.proprio_size
     t0 = walked[0][0]

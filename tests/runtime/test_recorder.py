@@ -16,15 +16,19 @@ NJ = 29
 def _read(path: Path) -> dict[str, list[dict]]:
     """Decoded messages per topic; also checks schema/encoding and the summary written by close()."""
     out: dict[str, list[dict]] = {"tick": [], "event": []}
+    views = 0  # the Foxglove topics beside them (tests/runtime/test_foxglove.py decodes those)
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
+            if channel.topic not in out:
+                views += 1
+                continue
             assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
             json.loads(schema.data)
             out[channel.topic].append(json.loads(message.data))
         summary = reader.get_summary()
     assert summary is not None and summary.statistics is not None
-    assert summary.statistics.message_count == sum(map(len, out.values()))
+    assert summary.statistics.message_count == sum(map(len, out.values())) + views
     return out
 
 
