@@ -5,6 +5,10 @@ is the documented figure we check the model against) with the Orbbec Gemini 335L
 mounted on s49 (the camera GuideWalk's depth pipeline targets). The s49 torso (28.35 kg) is the
 only other difference; choose it with ``torso_mass=S49_TORSO_MASS`` if your unit is an s49.
 
+Inertials are Leju's URDF (``biped_s45.urdf``): mass, CoM and the full inertia tensor, products
+included, of every link. The right side is the mirror of the left except where Leju's own figures
+differ (``_RIGHT_ORIGINS``, ``_RIGHT_INERTIALS``).
+
 Everything here is plain numbers and numpy: the runtime imports it on the robot without MuJoCo.
 The MJCF (``sim_hw.mjcf``), the emulator, the CAN codec, the policy contract and training all
 read these tables; none of them repeats a figure.
@@ -24,17 +28,46 @@ import numpy as np
 Axis = Literal["x", "y", "z"]
 BusKind = Literal["ethercat", "can"]
 
-S45_TORSO_MASS = 22.113
+S45_TORSO_MASS = 22.11293803
 S49_TORSO_MASS = 28.348
 S45_TOTAL_MASS = 51.7  # URDF total, kuavo.md §1
 
 
 @dataclass(frozen=True)
 class Inertial:
+    """A link's mass, CoM and inertia tensor about the CoM, all in the link frame (Leju's URDF inertial
+    origins have rpy = 0, so its tensors are in the link frame as written)."""
+
     mass: float
     com: tuple[float, float, float]
-    diag: tuple[float, float, float]  # ixx, iyy, izz about the CoM
-    ixz: float = 0.0
+    inertia: tuple[float, float, float, float, float, float]  # ixx iyy izz ixy ixz iyz (MuJoCo fullinertia order)
+
+    def __post_init__(self) -> None:
+        # MuJoCo refuses a non-physical body at compile time; fail here, naming the figures
+        if not self.mass > 0.0:
+            raise ValueError(f"link mass {self.mass} kg must be positive")
+        a, b, c = self.principal_moments
+        if a <= 0.0:
+            raise ValueError(f"inertia {self.inertia} is not positive definite (principal moments {a:g} {b:g} {c:g})")
+        if a + b < c:
+            raise ValueError(f"inertia {self.inertia} violates the triangle inequality A + B >= C "
+                             f"(principal moments {a:g} {b:g} {c:g})")
+
+    @property
+    def tensor(self) -> np.ndarray:
+        ixx, iyy, izz, ixy, ixz, iyz = self.inertia
+        return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+
+    @property
+    def principal_moments(self) -> np.ndarray:
+        """Ascending eigenvalues of the tensor (what MuJoCo stores as ``body_inertia``, in its own order)."""
+        return np.linalg.eigvalsh(self.tensor)
+
+    def mirrored(self) -> "Inertial":
+        """The link reflected through the sagittal plane (y -> -y): its twin on the other side."""
+        x, y, z = self.com
+        ixx, iyy, izz, ixy, ixz, iyz = self.inertia
+        return Inertial(self.mass, (x, -y, z), (ixx, iyy, izz, -ixy, ixz, -iyz))
 
 
 @dataclass(frozen=True)
@@ -131,6 +164,35 @@ IMU_LINK = "base_link"  # imu_in_torso = [0, 0, 0]
 LEG_HOLD_KP = (500.0, 300.0, 500.0, 500.0, 800.0, 300.0)
 LEG_HOLD_KD = (10.0, 6.0, 10.0, 12.0, 10.0, 6.0)
 
+# Leju's right side where it is not the mirror of its left, beyond the CAD export's rounding (um, mg):
+# the hip pitch, knee, ankle and wrist roll origins (the right ankle sits 0.22 mm ahead of and 1 mm
+# outboard of the left's mirror), the thigh, shank and foot CoMs and masses, and the hand's tensor.
+# The rest of the right side is the mirror of the left tables below.
+_RIGHT_ORIGINS: dict[str, tuple[float, float, float]] = {
+    "leg_r3_joint": (-0.0000488, 0.0, -0.1287),
+    "leg_r4_joint": (0.0001471, 0.0, -0.284),
+    "leg_r5_joint": (0.0001198, 0.0, -0.346),
+    "zarm_r6_joint": (0.0, 0.0, -0.10646),
+}
+_RIGHT_INERTIALS: dict[str, Inertial] = {
+    "leg_r3_link": Inertial(4.50385993, (0.00208315, -0.01199644, -0.08411379),
+                            (0.03893478, 0.03942522, 0.01000016, -7.792e-05, 0.00103064, -0.00219154)),
+    "leg_r4_link": Inertial(1.62655699, (0.00743231, -5.343e-05, -0.11558701),
+                            (0.01241258, 0.0122692, 0.00097927, 2.28e-06, 6.289e-05, 2.902e-05)),
+    "leg_r6_link": Inertial(0.49861272, (0.03734098, -2.22e-06, -0.03882684),
+                            (0.00039238, 0.00158655, 0.00172579, 3e-08, 4.618e-05, 0.0)),
+    "zarm_r7_link": Inertial(0.64, (0.00186, -0.01014, -0.09044), (0.00069, 0.00068, 0.00012, -1e-05, 2e-05, 5e-05)),
+}
+
+
+def _sided(side: str, joint: str, link: str, origin: tuple[float, float, float],
+           inertial: Inertial) -> tuple[tuple[float, float, float], Inertial]:
+    """Origin and inertial of one side from the left's: the right's own where Leju's differ, else the mirror."""
+    if side == "l":
+        return origin, inertial
+    x, y, z = origin
+    return _RIGHT_ORIGINS.get(joint, (x, -y, z)), _RIGHT_INERTIALS.get(link, inertial.mirrored())
+
 
 def _leg(side: str) -> list[Joint]:
     s = 1.0 if side == "l" else -1.0
@@ -140,30 +202,35 @@ def _leg(side: str) -> list[Joint]:
     def rng(lo: float, hi: float, mirror: bool) -> tuple[float, float]:
         return (-hi, -lo) if (mirror and side == "r") else (lo, hi)
 
-    hip_pitch_origin = (0.0005, -0.001, -0.1287) if side == "l" else (-0.00005, 0.0, -0.1287)
     rows = [
-        # role, origin, axis, range, mirror, vel, effort, kp, kd, armature, static, inertial
-        ("hip roll", (-0.0025, s * 0.087, -0.066), "x", (-0.3142, 0.6632), True, 14.0, 180.0, 100.0, 4.0, 0.05, 1.0,
-         Inertial(1.711, (-0.0043, 0.0, -0.0085), (0.00206, 0.00277, 0.00371))),
+        # role, left origin, axis, range, mirror, vel, effort, kp, kd, armature, static, left inertial
+        ("hip roll", (-0.0025, 0.087, -0.066), "x", (-0.3142, 0.6632), True, 14.0, 180.0, 100.0, 4.0, 0.05, 1.0,
+         Inertial(1.71093115, (-0.00430148, -2.708e-05, -0.00851195),
+                  (0.00206092, 0.00277274, 0.00370826, 1.97e-06, 6.944e-05, -5.1e-06))),
         ("hip yaw", (0.0, 0.0, 0.0), "z", (-0.8727, 0.7854), True, 23.0, 100.0, 100.0, 4.0, 0.025, 0.5,
-         Inertial(0.580, (0.0, s * -0.0023, -0.0906), (0.00224, 0.00123, 0.00146))),
-        ("hip pitch", hip_pitch_origin, "y", (-2.0071, 1.5708), False, 23.0, 100.0, 100.0, 4.0, 0.025, 0.5,
-         Inertial(4.504, (0.0015, s * 0.0120, -0.0841), (0.0389, 0.0394, 0.0100))),
-        ("knee", (-0.00007, 0.0, -0.284), "y", (0.0, 2.5307), False, 14.0, 180.0, 150.0, 8.0, 0.05, 1.0,
-         Inertial(1.628, (0.0070, s * 0.0001, -0.1155), (0.01244, 0.01230, 0.00098))),
-        ("ankle pitch", (-0.00043, 0.0, -0.346), "y", (-0.8727, 0.3491), False, 10.0, 72.0, 40.0, 4.0, 0.05, 0.2,
-         Inertial(0.072, (0.0, 0.0, 0.0), (1e-5, 1e-5, 1e-5))),
+         Inertial(0.58029165, (0.0, -0.00231118, -0.09062539),
+                  (0.00223984, 0.00123175, 0.00146391, 0.0, 3e-08, -6.98e-06))),
+        ("hip pitch", (0.0005004, -0.001, -0.1287), "y", (-2.0071, 1.5708), False, 23.0, 100.0, 100.0, 4.0, 0.025, 0.5,
+         Inertial(4.50393141, (0.00150537, 0.01199614, -0.08411619),
+                  (0.0389365, 0.03942609, 0.00999961, 7.866e-05, 0.00102086, 0.00219138))),
+        ("knee", (-0.0000687, 0.0, -0.284), "y", (0.0, 2.5307), False, 14.0, 180.0, 150.0, 8.0, 0.05, 1.0,
+         Inertial(1.62776815, (0.00696242, 5.314e-05, -0.11549851),
+                  (0.01243912, 0.01229563, 0.00097937, -2.29e-06, 5.881e-05, -2.895e-05))),
+        ("ankle pitch", (-0.0004316, 0.0, -0.346), "y", (-0.8727, 0.3491), False, 10.0, 72.0, 40.0, 4.0, 0.05, 0.2,
+         Inertial(0.07193524, (0.0, 0.0, 0.0), (6.92e-06, 6.92e-06, 1.218e-05, 0.0, 0.0, 0.0))),
         ("ankle roll", (0.0, 0.0, 0.0), "x", (-0.2618, 0.2618), True, 10.0, 36.0, 40.0, 4.0, 0.05, 0.2,
-         Inertial(0.499, (0.0373, 0.0, -0.0388), (0.00039, 0.00159, 0.00173))),
+         Inertial(0.49861272, (0.03732754, -2.22e-06, -0.03883977),
+                  (0.00039242, 0.00158655, 0.00172576, 3e-08, 4.664e-05, 0.0))),
     ]
     defaults = (0.0, 0.0, -0.27, 0.52, -0.3, 0.0)
     joints = []
     parent = "base_link"
     for i, (role, origin, axis, r, mirror, vel, eff, kp, kd, arm, fs, inertial) in enumerate(rows):
-        child = f"leg_{side}{i + 1}_link"
+        name, child = f"leg_{side}{i + 1}_joint", f"leg_{side}{i + 1}_link"
+        origin, inertial = _sided(side, name, child, origin, inertial)
         lo, hi = rng(*r, mirror)
         joints.append(Joint(
-            name=f"leg_{side}{i + 1}_joint", role=f"{'left' if s > 0 else 'right'} {role}", parent=parent,
+            name=name, role=f"{'left' if s > 0 else 'right'} {role}", parent=parent,
             child=child, origin=origin, axis=axis, lower=lo, upper=hi, velocity_limit=vel, effort_limit=eff,
             default=defaults[i], kp=kp, kd=kd, armature=arm, static_friction=fs, viscous_friction=0.2,
             bus=BusSlot("ethercat", ec, first_slave + i), inertial=inertial,
@@ -176,27 +243,28 @@ def _arm(side: str) -> list[Joint]:
     s = 1.0 if side == "l" else -1.0
     first_can = 0x01 if side == "l" else 0x07
     rows = [
-        # role, origin, axis, range, mirror, vel, effort, kp, armature, static, inertial
-        ("shoulder pitch", (-0.0175, s * 0.2927, 0.4245), "y", (-3.1416, 1.5708), False, 23.0, 100.0, 30.0, 0.025, 0.5,
-         Inertial(0.962, (-0.0008, s * -0.0222, 0.0003), (0.00225, 0.00099, 0.00227))),
+        # role, left origin, axis, range, mirror, vel, effort, kp, armature, static, left inertial
+        ("shoulder pitch", (-0.0175, 0.2927, 0.4245), "y", (-3.1416, 1.5708), False, 23.0, 100.0, 30.0, 0.025, 0.5,
+         Inertial(0.962, (-0.00083, -0.02218, 0.00035), (0.00225, 0.00099, 0.00227, -3e-05, 0.0, -2e-05))),
         ("shoulder roll", (0.0, 0.0, 0.0), "x", (-0.3491, 2.0944), True, 19.15, 50.0, 30.0, 0.02, 0.3,
-         Inertial(0.570, (-0.0079, 0.0, -0.0466), (0.00163, 0.00211, 0.00122))),
+         Inertial(0.57, (-0.00791, 0.0, -0.04655), (0.00163, 0.00211, 0.00122, 0.0, 5e-05, 0.0))),
         ("upper-arm yaw", (0.0, 0.0, 0.0), "z", (-1.5708, 1.5708), True, 18.84, 36.0, 30.0, 0.02, 0.2,
-         Inertial(1.650, (0.0063, s * 0.0011, -0.2088), (0.00815, 0.00828, 0.00206))),
+         Inertial(1.65, (0.00628, 0.00107, -0.20878), (0.00815, 0.00828, 0.00206, -4e-05, 0.00085, 0.00014))),
         ("elbow", (0.02, 0.0, -0.2837), "y", (-2.6180, 0.0), False, 18.84, 50.0, 20.0, 0.02, 0.3,
-         Inertial(0.429, (-0.0161, s * 0.0014, -0.0486), (0.00135, 0.00114, 0.00083))),
+         Inertial(0.429, (-0.01611, 0.00143, -0.04857), (0.00135, 0.00114, 0.00083, 0.0, -0.0001, 0.0))),
         ("wrist yaw", (-0.02, 0.0, -0.12704), "z", (-1.5708, 1.5708), True, 21.67, 12.0, 10.0, 0.01, 0.1,
-         Inertial(0.610, (-0.0021, s * 0.0002, -0.0508), (0.00107, 0.00146, 0.00083))),
+         Inertial(0.61, (-0.00207, 0.00018, -0.05079), (0.00107, 0.00146, 0.00083, 0.0, -4e-05, 0.0))),
         ("wrist roll", (0.0002, 0.0, -0.10646), "x", (-1.3090, 0.6981), True, 21.67, 12.0, 10.0, 0.01, 0.1,
-         Inertial(0.331, (-0.0011, s * 0.0034, -0.0134), (0.00022, 0.00027, 0.00028))),
+         Inertial(0.331, (-0.00111, 0.00335, -0.01335), (0.00022, 0.00027, 0.00028, 0.0, 0.0, 0.0))),
         ("wrist pitch", (0.0, 0.0, -0.0210), "y", (-0.6981, 0.6981), False, 21.67, 12.0, 10.0, 0.01, 0.1,
-         Inertial(0.640, (0.0019, s * 0.0101, -0.0904), (0.00071, 0.00070, 0.00012))),
+         Inertial(0.64, (0.00186, 0.01014, -0.09044), (0.00071, 0.0007, 0.00012, 1e-05, 2e-05, -4e-05))),
     ]
     defaults = (0.26, 0.0, 0.0, -0.52, 0.0, 0.0, 0.0)
     joints = []
     parent = "base_link"
     for i, (role, origin, axis, r, mirror, vel, eff, kp, arm, fs, inertial) in enumerate(rows):
-        child = f"zarm_{side}{i + 1}_link"
+        name, child = f"zarm_{side}{i + 1}_joint", f"zarm_{side}{i + 1}_link"
+        origin, inertial = _sided(side, name, child, origin, inertial)
         lo, hi = r
         if mirror and side == "r":
             lo, hi = -hi, -lo
@@ -205,7 +273,7 @@ def _arm(side: str) -> list[Joint]:
         else:
             bus = BusSlot("can", "can0", first_can + i - 1, CanRange())
         joints.append(Joint(
-            name=f"zarm_{side}{i + 1}_joint", role=f"{'left' if s > 0 else 'right'} {role}", parent=parent,
+            name=name, role=f"{'left' if s > 0 else 'right'} {role}", parent=parent,
             child=child, origin=origin, axis=axis, lower=lo, upper=hi, velocity_limit=vel, effort_limit=eff,
             default=defaults[i], kp=kp, kd=3.0, armature=arm, static_friction=fs, viscous_friction=0.2,
             bus=bus, inertial=inertial))
@@ -221,11 +289,12 @@ def _head() -> list[Joint]:
         Joint("zhead_1_joint", "head yaw", "base_link", "zhead_1_link", (-0.0185, 0.0, 0.6014), "z",
               -1.5708, 1.5708, 5.23, 1.5, 0.0, 15.0, 0.5, 0.005, 0.05, 0.2,
               BusSlot("can", "can0", 0x0D, CanRange()),
-              Inertial(0.350, (0.0, 0.006, -0.0105), (7e-5, 5e-5, 5e-5)), policy=False),
+              Inertial(0.35, (2e-05, 0.00605, -0.01052), (7e-05, 5e-05, 5e-05, 0.0, 0.0, 0.0)), policy=False),
         Joint("zhead_2_joint", "head pitch", "zhead_1_link", "zhead_2_link", (0.0, 0.0, 0.0), "y",
               -0.5236, 0.5236, 5.23, 12.0, 0.0, 15.0, 0.5, 0.005, 0.05, 0.2,
               BusSlot("can", "can0", 0x0E, CanRange()),
-              Inertial(0.549, (0.0265, -0.0014, 0.1067), (0.00346, 0.00348, 0.00222)), policy=False),
+              Inertial(0.5492, (0.02648, -0.00142, 0.10674), (0.00346, 0.00348, 0.00222, -3e-05, 0.00017, -7e-05)),
+              policy=False),
     ]
 
 
@@ -361,8 +430,13 @@ class RobotDescription:
 
 
 def kuavo_4pro() -> RobotDescription:
-    joints = tuple(_leg("l") + _leg("r") + _arm("l") + _arm("r") + _head())
-    torso = Inertial(S45_TORSO_MASS, (-0.0185, 0.0003, 0.1930), (0.9310, 0.8259, 0.2769), ixz=-0.0721)
+    right = _leg("r") + _arm("r")
+    stray = (set(_RIGHT_ORIGINS) | set(_RIGHT_INERTIALS)) - {n for j in right for n in (j.name, j.child)}
+    if stray:
+        raise ValueError(f"right-side figures for joints or links the right side does not have: {sorted(stray)}")
+    joints = tuple(_leg("l") + right[:6] + _arm("l") + right[6:] + _head())
+    torso = Inertial(S45_TORSO_MASS, (-0.0185005, 0.00031952, 0.1929569),
+                     (0.93103133, 0.82590532, 0.27686612, 0.00011763, -0.07210993, 6.88e-06))
     return RobotDescription(name="kuavo4pro_s45", joints=joints, torso=torso)
 
 

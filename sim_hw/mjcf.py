@@ -22,11 +22,11 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from drivers.kinematics import rpy_matrix, standing_base_pose
-from drivers.robot import (FOOT_HALF_WIDTH, FOOT_HEEL_X, FOOT_SOLE_Z, FOOT_TOE_X, ROBOT, Joint, RobotDescription,
-                           SensorMount)
+from drivers.robot import (FOOT_HALF_WIDTH, FOOT_HEEL_X, FOOT_SOLE_Z, FOOT_TOE_X, ROBOT, Inertial, Joint,
+                           RobotDescription, SensorMount)
 
 if TYPE_CHECKING:
-    from sim_hw.scenes import Scene
+    from sim_hw.geometry import Scene
 
 ActuatorKind = Literal["motor", "position"]
 
@@ -46,8 +46,8 @@ _LINK_GEOMS: dict[str, list[str]] = {
 }
 
 
-def _f(*xs: float) -> str:
-    return " ".join(f"{x:.6g}" for x in xs)
+def _f(*xs: float, digits: int = 6) -> str:
+    return " ".join(f"{x:.{digits}g}" for x in xs)
 
 
 def _joint_class(j: Joint) -> str:
@@ -76,9 +76,10 @@ def _defaults(robot: RobotDescription) -> str:
   </default>"""
 
 
-def _inertial(m: float, com: tuple, diag: tuple, ixz: float = 0.0) -> str:
-    ixx, iyy, izz = diag
-    return f'<inertial pos="{_f(*com)}" mass="{m:g}" fullinertia="{_f(ixx, iyy, izz, 0.0, ixz, 0.0)}"/>'
+def _inertial(i: Inertial) -> str:
+    """All six tensor terms, at the URDF's precision (its figures have up to 8 significant digits)."""
+    return (f'<inertial pos="{_f(*i.com, digits=9)}" mass="{i.mass:.9g}" '
+            f'fullinertia="{_f(*i.inertia, digits=9)}"/>')
 
 
 def _site(name: str, mount: SensorMount) -> str:
@@ -134,7 +135,7 @@ def _body_tree(robot: RobotDescription, parent: str, indent: int) -> str:
             continue
         side = j.name.split("_")[1][0] if j.name.startswith(("leg_", "zarm_")) else ""
         inner = [
-            _inertial(j.inertial.mass, j.inertial.com, j.inertial.diag, j.inertial.ixz),
+            _inertial(j.inertial),
             f'<joint name="{j.name}" class="{_joint_class(j)}" range="{_f(j.lower, j.upper)}"/>',
             *_body_extras(robot, j.child, side),
         ]
@@ -202,7 +203,6 @@ def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, ac
         raise ValueError(f"actuators must be 'motor' or 'position', not {actuators!r}")
     if not (0.0 < timestep <= 0.01):
         raise ValueError(f"timestep {timestep} s is outside (0, 0.01]")
-    t = robot.torso
     torso_extras = "\n".join("      " + x for x in _body_extras(robot, "base_link", ""))
     start_xy, start_yaw, ground = (0.0, 0.0), 0.0, 0.0
     scene_geoms = scene_assets = ""
@@ -227,7 +227,7 @@ def build_mjcf(robot: RobotDescription = ROBOT, scene: "Scene | None" = None, ac
 {scene_geoms}
     <body name="base_link" childclass="kuavo" pos="{_f(*key[:3])}" quat="{_f(*key[3:7])}">
       <freejoint name="floating_base"/>
-      {_inertial(t.mass, t.com, t.diag, t.ixz)}
+      {_inertial(robot.torso)}
       <site name="imu" pos="0 0 0"/>
       <camera name="track" mode="trackcom" pos="1.6 -2.6 0.5" xyaxes="0.85 0.53 0 -0.12 0.2 0.97"/>
 {torso_extras}

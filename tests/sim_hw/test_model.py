@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.joint_bus import JointCommand
-from drivers.kinematics import foot_corners, standing_base_pose
+from drivers.kinematics import foot_corners, link_frames, standing_base_pose
 from drivers.robot import ROBOT, RobotDescription
 from sim_hw.mjcf import build_mjcf, home_qpos
 from sim_hw.physics import EmulatedRobot
@@ -53,7 +53,56 @@ def test_right_side_mirrors_left():
             assert (right.lower, right.upper) == pytest.approx((-left.upper, -left.lower))
         else:
             assert (right.lower, right.upper) == pytest.approx((left.lower, left.upper))
-        assert left.inertial.mass == right.inertial.mass
+        # Leju's right thigh and shank are up to 1.2 g lighter than the left's
+        assert right.inertial.mass == pytest.approx(left.inertial.mass, rel=1e-3)
+
+
+def _link_inertial(link: str):
+    return ROBOT.torso if link == "base_link" else next(j.inertial for j in ROBOT.joints if j.child == link)
+
+
+@pytest.mark.parametrize("link", ["base_link", "leg_l3_link", "leg_r3_link", "zarm_l4_link", "zarm_r4_link",
+                                  "zarm_r7_link"])
+def test_body_inertias_are_the_full_tensors_of_the_description(model, link: str):
+    """MuJoCo keeps principal moments and axes; rebuilt, they are the description's tensor, products included."""
+    inertial, body = _link_inertial(link), model.body(link)
+    axes = np.zeros(9)
+    mujoco.mju_quat2Mat(axes, body.iquat)
+    axes = axes.reshape(3, 3)
+    tensor = axes @ np.diag(body.inertia) @ axes.T
+    assert np.abs(inertial.tensor - np.diag(np.diag(inertial.tensor))).max() > 1e-5  # products that matter
+    np.testing.assert_allclose(tensor, inertial.tensor, rtol=0.0, atol=1e-9)
+    np.testing.assert_allclose(body.ipos, inertial.com, rtol=0.0, atol=1e-9)
+    assert body.mass[0] == pytest.approx(inertial.mass)
+
+
+def test_right_links_sit_where_lejus_urdf_puts_them(model):
+    """The right ankle and wrist from Leju's right-side origins (biped_s45.urdf), not the left's mirror."""
+    urdf = {  # sums of the URDF joint origins at q = 0, base frame
+        "leg_r6_link": (-0.0024999 - 4.88006581e-05 + 1.47138573e-04 + 1.19806051e-04, -0.087,
+                        -0.066 - 0.1287 - 0.283999983 - 0.345999979),
+        "zarm_r6_link": (-0.017499853 + 0.02 - 0.02 + 0.0, -0.2927, 0.4245 - 0.2837 - 0.127037274 - 0.106462726),
+    }
+    frames = link_frames(np.zeros(ROBOT.num_joints))
+    d = mujoco.MjData(model)
+    d.qpos[:] = 0.0
+    d.qpos[3] = 1.0
+    mujoco.mj_kinematics(model, d)
+    for link, expected in urdf.items():
+        left = frames[link.replace("_r", "_l", 1)][1]
+        assert abs(left[0] - expected[0]) > 1e-4  # the left's mirror would be 0.2 mm off
+        np.testing.assert_allclose(frames[link][1], expected, rtol=0.0, atol=1e-6)
+        np.testing.assert_allclose(d.body(link).xpos - d.body("base_link").xpos, expected, rtol=0.0, atol=1e-6)
+    # and the numpy FK and MuJoCo agree on the whole right side at a random pose
+    q = np.random.default_rng(0).uniform(ROBOT.lower, ROBOT.upper)
+    d.qpos[7:] = q
+    mujoco.mj_kinematics(model, d)
+    frames = link_frames(q)
+    for j in ROBOT.joints:
+        if j.name.startswith(("leg_r", "zarm_r")):
+            np.testing.assert_allclose(d.body(j.child).xpos - d.body("base_link").xpos, frames[j.child][1],
+                                       rtol=0.0, atol=1e-9, err_msg=j.child)
+            np.testing.assert_allclose(d.body(j.child).xmat.reshape(3, 3), frames[j.child][0], atol=1e-9)
 
 
 def test_named_sites_and_camera(model):

@@ -35,9 +35,9 @@
   <worldbody>
 
 
-    <body name="base_link" childclass="kuavo" pos="0 0 0.861446" quat="0.999688 -0 0.0249974 0">
+    <body name="base_link" childclass="kuavo" pos="0 0 0.861534" quat="0.999688 -0 0.0249974 0">
       <freejoint name="floating_base"/>
-      <inertial pos="-0.0185 0.0003 0.193" mass="22.113" fullinertia="0.931 0.8259 0.2769 0 -0.0721 0"/>
+      <inertial pos="-0.0185005 0.00031952 0.1929569" mass="22.112938" fullinertia="0.93103133 0.82590532 0.27686612 0.00011763 -0.07210993 6.88e-06"/>
       <site name="imu" pos="0 0 0"/>
       <camera name="track" mode="trackcom" pos="1.6 -2.6 0.5" xyaxes="0.85 0.53 0 -0.12 0.2 0.97"/>
       <geom name="base_col0" type="box" size="0.1 0.12 0.15" pos="0 0 0.15"/>
@@ -45,24 +45,24 @@
       <site name="lidar" pos="0.13 0 0.35" xyaxes="0.970645 0 -0.240519 2.9455e-17 -1 1.1887e-16"/>
       <body name="lidar_link" pos="0.13 0 0.35"><inertial pos="0 0 0" mass="0.269" diaginertia="1e-4 1e-4 1e-4"/><geom name="lidar_shell" class="decor" type="cylinder" size="0.033 0.03" rgba="0.1 0.1 0.1 1"/></body>
       <body name="leg_l1_link" pos="-0.0025 0.087 -0.066">
-        <inertial pos="-0.0043 0 -0.0085" mass="1.711" fullinertia="0.00206 0.00277 0.00371 0 0 0"/>
+        <inertial pos="-0.00430148 -2.708e-05 -0.00851195" mass="1.71093115" fullinertia="0.00206092 0.00277274 0.00370826 1.97e-06 6.944e-05 -5.1e-06"/>
         <joint name="leg_l1_joint" class="leg1" range="-0.3142 0.6632"/>
         <body name="leg_l2_link" pos="0 0 0">
-          <inertial pos="0 -0.0023 -0.0906" mass="0.58" fullinertia="0.00224 0.00123 0.00146 0 0 0"/>
+          <inertial pos="0 -0.00231118 -0.09062539" mass="0.58029165" fullinertia="0.00223984 0.00123175 0.00146391 0 3e-08 -6.98e-06"/>
           <joint name="leg_l2_joint" class="leg2" range="-0.8727 0.7854"/>
-          <body name="leg_l3_link" pos="0.0005 -0.001 -0.1287">
-            <inertial pos="0.0015 0.012 -0.0841" mass="4.504" fullinertia="0.0389 0.0394 0.01 0 0 0"/>
+          <body name="leg_l3_link" pos="0.0005004 -0.001 -0.1287">
+            <inertial pos="0.00150537 0.01199614 -0.08411619" mass="4.50393141" fullinertia="0.0389365 0.03942609 0.00999961 7.866e-05 0.00102086 0.00219138"/>
             <joint name="leg_l3_joint" class="leg3" range="-2.0071 1.5708"/>
             <geom name="leg_l3_col0" type="capsule" size="0.06" fromto="0 0 -0.03 0 0 -0.25"/>
-            <body name="leg_l4_link" pos="-7e-05 0 -0.284">
-              <inertial pos="0.007 0.0001 -0.1155" mass="1.628" fullinertia="0.01244 0.0123 0.00098 0 0 0"/>
+            <body name="leg_l4_link" pos="-6.87e-05 0 -0.284">
+              <inertial pos="0.00696242 5.314e-05 -0.11549851" mass="1.62776815" fullinertia="0.01243912 0.01229563 0.00097937 -2.29e-06 5.881e-05 -2.895e-05"/>
               <joint name="leg_l4_joint" class="leg4" range="0 2.5307"/>
               <geom name="leg_l4_col0" type="capsule" size="0.04" fromto="0 0 -0.03 0 0 -0.30"/>
-              <body name="leg_l5_link" pos="-0.00043 0 -0.346">
-                <inertial pos="0 0 0" mass="0.072" fullinertia="1e-05 1e-05 1e-05 0 0 0"/>
+              <body name="leg_l5_link" pos="-0.0004316 0 -0.346">
+                <inertial pos="0 0 0" mass="0.07193524" fullinertia="6.92e-06 6.92e-06 1.218e-05 0 0 0"/>
                 <joint name="leg_l5_joint" class="leg5" range="-0.8727 0.3491"/>
                 <body name="leg_l6_link" pos="0 0 0">
-                  <inertial pos="0.0373 0 -0.0388" mass="0.499" fullinertia="0.00039 0.00159 0.00173 0 0 0"/>
+                  <inertial pos="0.03732754 -2.22e-06 -0.03883977" mass="0.49861272" fullinertia="0.00039242 0.00158655 0.00172576 3e-08 4.664e-05 0"/>
                   <joint name="leg_l6_joint" class="leg6" range="-0.2618 0.2618"/>
                   <geom name="l_foot" class="foot" size="0.122002 0.04773 0.01" pos="0.048838 0 -0.0495"/>
                   <site name="l_foot_toe" pos="0.17084 0 -0.0595"/>
@@ -76,24 +76,24 @@
         </body>
       </body>
       <body name="leg_r1_link" pos="-0.0025 -0.087 -0.066">
-        <inertial pos="-0.0043 0 -0.0085" mass="1.711" fullinertia="0.00206 0.00277 0.00371 0 0 0"/>
+        <inertial pos="-0.00430148 2.708e-05 -0.00851195" mass="1.71093115" fullinertia="0.00206092 0.00277274 0.00370826 -1.97e-06 6.944e-05 5.1e-06"/>
         <joint name="leg_r1_joint" class="leg1" range="-0.6632 0.3142"/>
-        <body name="leg_r2_link" pos="0 0 0">
-          <inertial pos="0 0.0023 -0.0906" mass="0.58" fullinertia="0.00224 0.00123 0.00146 0 0 0"/>
+        <body name="leg_r2_link" pos="0 -0 0">
+          <inertial pos="0 0.00231118 -0.09062539" mass="0.58029165" fullinertia="0.00223984 0.00123175 0.00146391 -0 3e-08 6.98e-06"/>
           <joint name="leg_r2_joint" class="leg2" range="-0.7854 0.8727"/>
-          <body name="leg_r3_link" pos="-5e-05 0 -0.1287">
-            <inertial pos="0.0015 -0.012 -0.0841" mass="4.504" fullinertia="0.0389 0.0394 0.01 0 0 0"/>
+          <body name="leg_r3_link" pos="-4.88e-05 0 -0.1287">
+            <inertial pos="0.00208315 -0.01199644 -0.08411379" mass="4.50385993" fullinertia="0.03893478 0.03942522 0.01000016 -7.792e-05 0.00103064 -0.00219154"/>
             <joint name="leg_r3_joint" class="leg3" range="-2.0071 1.5708"/>
             <geom name="leg_r3_col0" type="capsule" size="0.06" fromto="0 0 -0.03 0 0 -0.25"/>
-            <body name="leg_r4_link" pos="-7e-05 0 -0.284">
-              <inertial pos="0.007 -0.0001 -0.1155" mass="1.628" fullinertia="0.01244 0.0123 0.00098 0 0 0"/>
+            <body name="leg_r4_link" pos="0.0001471 0 -0.284">
+              <inertial pos="0.00743231 -5.343e-05 -0.11558701" mass="1.62655699" fullinertia="0.01241258 0.0122692 0.00097927 2.28e-06 6.289e-05 2.902e-05"/>
               <joint name="leg_r4_joint" class="leg4" range="0 2.5307"/>
               <geom name="leg_r4_col0" type="capsule" size="0.04" fromto="0 0 -0.03 0 0 -0.30"/>
-              <body name="leg_r5_link" pos="-0.00043 0 -0.346">
-                <inertial pos="0 0 0" mass="0.072" fullinertia="1e-05 1e-05 1e-05 0 0 0"/>
+              <body name="leg_r5_link" pos="0.0001198 0 -0.346">
+                <inertial pos="0 -0 0" mass="0.07193524" fullinertia="6.92e-06 6.92e-06 1.218e-05 -0 0 -0"/>
                 <joint name="leg_r5_joint" class="leg5" range="-0.8727 0.3491"/>
-                <body name="leg_r6_link" pos="0 0 0">
-                  <inertial pos="0.0373 0 -0.0388" mass="0.499" fullinertia="0.00039 0.00159 0.00173 0 0 0"/>
+                <body name="leg_r6_link" pos="0 -0 0">
+                  <inertial pos="0.03734098 -2.22e-06 -0.03882684" mass="0.49861272" fullinertia="0.00039238 0.00158655 0.00172579 3e-08 4.618e-05 0"/>
                   <joint name="leg_r6_joint" class="leg6" range="-0.2618 0.2618"/>
                   <geom name="r_foot" class="foot" size="0.122002 0.04773 0.01" pos="0.048838 0 -0.0495"/>
                   <site name="r_foot_toe" pos="0.17084 0 -0.0595"/>
@@ -107,27 +107,27 @@
         </body>
       </body>
       <body name="zarm_l1_link" pos="-0.0175 0.2927 0.4245">
-        <inertial pos="-0.0008 -0.0222 0.0003" mass="0.962" fullinertia="0.00225 0.00099 0.00227 0 0 0"/>
+        <inertial pos="-0.00083 -0.02218 0.00035" mass="0.962" fullinertia="0.00225 0.00099 0.00227 -3e-05 0 -2e-05"/>
         <joint name="zarm_l1_joint" class="arm1" range="-3.1416 1.5708"/>
         <body name="zarm_l2_link" pos="0 0 0">
-          <inertial pos="-0.0079 0 -0.0466" mass="0.57" fullinertia="0.00163 0.00211 0.00122 0 0 0"/>
+          <inertial pos="-0.00791 0 -0.04655" mass="0.57" fullinertia="0.00163 0.00211 0.00122 0 5e-05 0"/>
           <joint name="zarm_l2_joint" class="arm2" range="-0.3491 2.0944"/>
           <body name="zarm_l3_link" pos="0 0 0">
-            <inertial pos="0.0063 0.0011 -0.2088" mass="1.65" fullinertia="0.00815 0.00828 0.00206 0 0 0"/>
+            <inertial pos="0.00628 0.00107 -0.20878" mass="1.65" fullinertia="0.00815 0.00828 0.00206 -4e-05 0.00085 0.00014"/>
             <joint name="zarm_l3_joint" class="arm3" range="-1.5708 1.5708"/>
             <geom name="zarm_l3_col0" type="capsule" size="0.04" fromto="0 0 -0.03 0.01 0 -0.26"/>
             <body name="zarm_l4_link" pos="0.02 0 -0.2837">
-              <inertial pos="-0.0161 0.0014 -0.0486" mass="0.429" fullinertia="0.00135 0.00114 0.00083 0 0 0"/>
+              <inertial pos="-0.01611 0.00143 -0.04857" mass="0.429" fullinertia="0.00135 0.00114 0.00083 0 -0.0001 0"/>
               <joint name="zarm_l4_joint" class="arm4" range="-2.618 0"/>
               <body name="zarm_l5_link" pos="-0.02 0 -0.12704">
-                <inertial pos="-0.0021 0.0002 -0.0508" mass="0.61" fullinertia="0.00107 0.00146 0.00083 0 0 0"/>
+                <inertial pos="-0.00207 0.00018 -0.05079" mass="0.61" fullinertia="0.00107 0.00146 0.00083 0 -4e-05 0"/>
                 <joint name="zarm_l5_joint" class="arm5" range="-1.5708 1.5708"/>
                 <geom name="zarm_l5_col0" type="capsule" size="0.035" fromto="0 0 0 0 0 -0.09"/>
                 <body name="zarm_l6_link" pos="0.0002 0 -0.10646">
-                  <inertial pos="-0.0011 0.0034 -0.0134" mass="0.331" fullinertia="0.00022 0.00027 0.00028 0 0 0"/>
+                  <inertial pos="-0.00111 0.00335 -0.01335" mass="0.331" fullinertia="0.00022 0.00027 0.00028 0 0 0"/>
                   <joint name="zarm_l6_joint" class="arm6" range="-1.309 0.6981"/>
                   <body name="zarm_l7_link" pos="0 0 -0.021">
-                    <inertial pos="0.0019 0.0101 -0.0904" mass="0.64" fullinertia="0.00071 0.0007 0.00012 0 0 0"/>
+                    <inertial pos="0.00186 0.01014 -0.09044" mass="0.64" fullinertia="0.00071 0.0007 0.00012 1e-05 2e-05 -4e-05"/>
                     <joint name="zarm_l7_joint" class="arm7" range="-0.6981 0.6981"/>
                     <geom name="zarm_l7_col0" type="box" size="0.03 0.04 0.07" pos="0 0 -0.08"/>
                   </body>
@@ -138,27 +138,27 @@
         </body>
       </body>
       <body name="zarm_r1_link" pos="-0.0175 -0.2927 0.4245">
-        <inertial pos="-0.0008 0.0222 0.0003" mass="0.962" fullinertia="0.00225 0.00099 0.00227 0 0 0"/>
+        <inertial pos="-0.00083 0.02218 0.00035" mass="0.962" fullinertia="0.00225 0.00099 0.00227 3e-05 0 2e-05"/>
         <joint name="zarm_r1_joint" class="arm1" range="-3.1416 1.5708"/>
-        <body name="zarm_r2_link" pos="0 0 0">
-          <inertial pos="-0.0079 0 -0.0466" mass="0.57" fullinertia="0.00163 0.00211 0.00122 0 0 0"/>
+        <body name="zarm_r2_link" pos="0 -0 0">
+          <inertial pos="-0.00791 -0 -0.04655" mass="0.57" fullinertia="0.00163 0.00211 0.00122 -0 5e-05 -0"/>
           <joint name="zarm_r2_joint" class="arm2" range="-2.0944 0.3491"/>
-          <body name="zarm_r3_link" pos="0 0 0">
-            <inertial pos="0.0063 -0.0011 -0.2088" mass="1.65" fullinertia="0.00815 0.00828 0.00206 0 0 0"/>
+          <body name="zarm_r3_link" pos="0 -0 0">
+            <inertial pos="0.00628 -0.00107 -0.20878" mass="1.65" fullinertia="0.00815 0.00828 0.00206 4e-05 0.00085 -0.00014"/>
             <joint name="zarm_r3_joint" class="arm3" range="-1.5708 1.5708"/>
             <geom name="zarm_r3_col0" type="capsule" size="0.04" fromto="0 0 -0.03 0.01 0 -0.26"/>
-            <body name="zarm_r4_link" pos="0.02 0 -0.2837">
-              <inertial pos="-0.0161 -0.0014 -0.0486" mass="0.429" fullinertia="0.00135 0.00114 0.00083 0 0 0"/>
+            <body name="zarm_r4_link" pos="0.02 -0 -0.2837">
+              <inertial pos="-0.01611 -0.00143 -0.04857" mass="0.429" fullinertia="0.00135 0.00114 0.00083 -0 -0.0001 -0"/>
               <joint name="zarm_r4_joint" class="arm4" range="-2.618 0"/>
-              <body name="zarm_r5_link" pos="-0.02 0 -0.12704">
-                <inertial pos="-0.0021 -0.0002 -0.0508" mass="0.61" fullinertia="0.00107 0.00146 0.00083 0 0 0"/>
+              <body name="zarm_r5_link" pos="-0.02 -0 -0.12704">
+                <inertial pos="-0.00207 -0.00018 -0.05079" mass="0.61" fullinertia="0.00107 0.00146 0.00083 -0 -4e-05 -0"/>
                 <joint name="zarm_r5_joint" class="arm5" range="-1.5708 1.5708"/>
                 <geom name="zarm_r5_col0" type="capsule" size="0.035" fromto="0 0 0 0 0 -0.09"/>
-                <body name="zarm_r6_link" pos="0.0002 0 -0.10646">
-                  <inertial pos="-0.0011 -0.0034 -0.0134" mass="0.331" fullinertia="0.00022 0.00027 0.00028 0 0 0"/>
+                <body name="zarm_r6_link" pos="0 0 -0.10646">
+                  <inertial pos="-0.00111 -0.00335 -0.01335" mass="0.331" fullinertia="0.00022 0.00027 0.00028 -0 0 -0"/>
                   <joint name="zarm_r6_joint" class="arm6" range="-0.6981 1.309"/>
-                  <body name="zarm_r7_link" pos="0 0 -0.021">
-                    <inertial pos="0.0019 -0.0101 -0.0904" mass="0.64" fullinertia="0.00071 0.0007 0.00012 0 0 0"/>
+                  <body name="zarm_r7_link" pos="0 -0 -0.021">
+                    <inertial pos="0.00186 -0.01014 -0.09044" mass="0.64" fullinertia="0.00069 0.00068 0.00012 -1e-05 2e-05 5e-05"/>
                     <joint name="zarm_r7_joint" class="arm7" range="-0.6981 0.6981"/>
                     <geom name="zarm_r7_col0" type="box" size="0.03 0.04 0.07" pos="0 0 -0.08"/>
                   </body>
@@ -169,10 +169,10 @@
         </body>
       </body>
       <body name="zhead_1_link" pos="-0.0185 0 0.6014">
-        <inertial pos="0 0.006 -0.0105" mass="0.35" fullinertia="7e-05 5e-05 5e-05 0 0 0"/>
+        <inertial pos="2e-05 0.00605 -0.01052" mass="0.35" fullinertia="7e-05 5e-05 5e-05 0 0 0"/>
         <joint name="zhead_1_joint" class="head1" range="-1.5708 1.5708"/>
         <body name="zhead_2_link" pos="0 0 0">
-          <inertial pos="0.0265 -0.0014 0.1067" mass="0.549" fullinertia="0.00346 0.00348 0.00222 0 0 0"/>
+          <inertial pos="0.02648 -0.00142 0.10674" mass="0.5492" fullinertia="0.00346 0.00348 0.00222 -3e-05 0.00017 -7e-05"/>
           <joint name="zhead_2_joint" class="head2" range="-0.5236 0.5236"/>
           <geom name="zhead_2_col0" type="sphere" size="0.1" pos="0.03 0 0.1"/>
           <site name="depth_camera" pos="0.10242 -0.0475 0.12619" xyaxes="0.927185 0 -0.374604 0 1 0"/>
@@ -225,6 +225,6 @@
     <framelinvel name="r_foot_vel" objtype="site" objname="r_foot"/>
   </sensor>
   <keyframe>
-    <key name="home" qpos="0 0 0.861446 0.999688 -0 0.0249974 0 0 0 -0.27 0.52 -0.3 0 0 0 -0.27 0.52 -0.3 0 0.26 0 0 -0.52 0 0 0 0.26 0 0 -0.52 0 0 0 0 0" ctrl="0 0 -0.27 0.52 -0.3 0 0 0 -0.27 0.52 -0.3 0 0.26 0 0 -0.52 0 0 0 0.26 0 0 -0.52 0 0 0 0 0"/>
+    <key name="home" qpos="0 0 0.861534 0.999688 -0 0.0249974 0 0 0 -0.27 0.52 -0.3 0 0 0 -0.27 0.52 -0.3 0 0.26 0 0 -0.52 0 0 0 0.26 0 0 -0.52 0 0 0 0 0" ctrl="0 0 -0.27 0.52 -0.3 0 0 0 -0.27 0.52 -0.3 0 0.26 0 0 -0.52 0 0 0 0.26 0 0 -0.52 0 0 0 0 0"/>
   </keyframe>
 </mujoco>
