@@ -46,7 +46,8 @@ from perception.mapping import TerrainPerception
 from perception.odometry import LidarOdometry, OdometryConfig, RegisteredScan, base_T_lidar
 from sim_hw.lidar import DEFAULT_POINT_RATE, NATIVE_POINT_RATE, LivoxUdpSender, Mid360Emulator, RayCaster
 from sim_hw.physics import EmulatedRobot
-from sim_hw.scenes import Scene, build_scene
+from sim_hw.geometry import Scene
+from sim_hw.scenes import build_scene
 
 TICK_S = 0.005  # pose update and emulator batch
 # Around the wall (x 2.55..2.95, |y| < 0.6) and outside the post (4.3, -0.5), between the ramp

@@ -105,7 +105,7 @@ class LidarExteroception(_WithDepth):
 
 class GroundTruthExteroception(_WithDepth):
     """Simulation only, labelled as such: what a perfect elevation map would give. ``scene`` is the
-    emulator's (``sim_hw.scenes.Scene``, imported by the sim-only caller)."""
+    emulator's (``sim_hw.geometry.Scene``, imported by the sim-only caller)."""
 
     label = "ground truth (emulator scene)"
     provides_pose = False  # the loop's pose is the emulator's ground truth

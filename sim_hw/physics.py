@@ -13,8 +13,9 @@ import numpy as np
 from drivers.joint_bus import JointCommand
 from drivers.pd_law import pd_torque
 from drivers.robot import ROBOT, RobotDescription
+from sim_hw.geometry import Scene
 from sim_hw.mjcf import build_mjcf
-from sim_hw.scenes import Scene, build_scene
+from sim_hw.scenes import build_scene
 
 
 @dataclass

@@ -27,7 +27,8 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from drivers import wire
-from sim_hw.scenes import Scene, build_scene
+from sim_hw.geometry import Scene
+from sim_hw.scenes import build_scene
 from training.composite_teacher import TeacherCheckpoint
 from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config

@@ -11,7 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sim_hw.scenes import Box, Cylinder, Frustum, HeightGrid, Scene, build_scene
+from sim_hw.geometry import Box, Cylinder, Frustum, HeightGrid, Scene
+from sim_hw.scenes import build_scene
 
 TERRAIN_TYPES = ("flat", "stairs_up", "stairs_down", "slope_up", "slope_down", "beam")
 NAV_TERRAIN_TYPES = ("obstacles", "detour", *TERRAIN_TYPES)  # the navigation task adds clutter to the terrains

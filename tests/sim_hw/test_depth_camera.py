@@ -23,7 +23,7 @@ from perception.depth import DepthTransform
 from sim_hw.depth_camera import (DepthCameraConfig, DepthCameraThread, DepthFrame, DepthPublisher,
                                  EmulatedDepthCamera, Snapshot, _RenderProcess, _SnapshotCamera, snapshot_of)
 from sim_hw.mjcf import build_mjcf
-from sim_hw.scenes import Box, Scene
+from sim_hw.geometry import Box, Scene
 
 WALL_X = 2.95  # the wall's near face; it spans y +-4 m, z 0..3 m: the whole view is wall or floor
 

@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_hw.scenes import SCENE_NAMES, Box, Cylinder, HeightGrid, Scene, build_scene, euler_to_quat, rotation_matrix
+from sim_hw.geometry import Box, Cylinder, HeightGrid, Scene, euler_to_quat, rotation_matrix
+from sim_hw.scenes import SCENE_NAMES, build_scene
 
 TAN10 = math.tan(math.radians(10.0))
 _angle = st.floats(-math.pi, math.pi, allow_nan=False)
@@ -182,7 +183,7 @@ def test_a_hill_in_mujoco_is_where_its_heights_say():
 
 
 def test_frustums_refuse_bad_shapes():
-    from sim_hw.scenes import Frustum
+    from sim_hw.geometry import Frustum
 
     Frustum("ok", (0.0, 0.0), (1.0, 0.5), 0.2, (1.0, 1.0, 0.5, 0.5))
     for kwargs, match in (({"height": 0.0}, "> 0"), ({"runs": (1.0, 1.0, 0.5)}, "runs"),
