@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import mujoco
 import numpy as np
@@ -148,37 +149,96 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     ], -2)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ObsTerm:
+    """One term of the teacher's observation, the one table of it: what it reads, its scale and clip,
+    and its sagittal mirror. The observation is the terms in table order, each clip(read * scale)."""
+
     name: str
     dim: int
     perm: np.ndarray  # mirror permutation within the term
     sign: np.ndarray  # mirror signs
+    read: Callable[[Any], np.ndarray]  # env -> (num_envs, dim), before scale and clip
+    scale: float = 1.0
+    clip: tuple[float, float] | None = None  # of the scaled value
+
+    def value(self, env: Any) -> np.ndarray:
+        v = self.read(env) * self.scale if self.scale != 1.0 else self.read(env)
+        if v.shape[1:] != (self.dim,):
+            raise ValueError(f"observation term {self.name!r} read shape {v.shape}, its table says {self.dim}")
+        return v if self.clip is None else np.clip(v, *self.clip)
 
 
-def _vec3(name: str, flip: str) -> ObsTerm:
+def _vec3(name: str, flip: str, read: Callable[[Any], np.ndarray], scale: float = 1.0) -> ObsTerm:
     """A 3-vector mirrored about the x-z plane: 'y' flips y (positions, forces); 'xz' flips x and z (axial)."""
     sign = {"y": np.array([1.0, -1.0, 1.0]), "xz": np.array([-1.0, 1.0, -1.0])}[flip]
-    return ObsTerm(name, 3, np.arange(3), sign)
+    return ObsTerm(name, 3, np.arange(3), sign, read, scale)
 
 
-def _joints(name: str, n: int = NUM_ACTIONS) -> ObsTerm:
-    return ObsTerm(name, n, ROBOT.mirror_perm[:n].copy(), ROBOT.mirror_sign[:n].copy())
+def _joints(name: str, read: Callable[[Any], np.ndarray], scale: float = 1.0, n: int = NUM_ACTIONS) -> ObsTerm:
+    return ObsTerm(name, n, ROBOT.mirror_perm[:n].copy(), ROBOT.mirror_sign[:n].copy(), read, scale)
 
 
-def _feet(name: str, per_foot: int = 1, flip_y: bool = False) -> ObsTerm:
+def _feet(name: str, read: Callable[[Any], np.ndarray], per_foot: int = 1, flip_y: bool = False,
+          scale: float = 1.0, clip: tuple[float, float] | None = None) -> ObsTerm:
     perm = np.concatenate([np.arange(per_foot) + per_foot, np.arange(per_foot)])
     sign = np.ones(2 * per_foot)
     if flip_y and per_foot == 3:
         sign[[1, 4]] = -1.0
-    return ObsTerm(name, 2 * per_foot, perm, sign)
+    return ObsTerm(name, 2 * per_foot, perm, sign, read, scale, clip)
 
 
 def _scan_term(grid: HeightScanGrid) -> ObsTerm:
+    """The exact terrain under the 17x11 scan points, in the student contract's encoding."""
     pts = grid.local_points()  # (187, 2) base-frame xy in the contract's flatten order
     mirrored = pts * np.array([1.0, -1.0])
     perm = np.array([int(np.argmin(np.abs(pts - m).sum(1))) for m in mirrored])
-    return ObsTerm("height_scan", len(pts), perm, np.ones(len(pts)))
+
+    def read(env: Any) -> np.ndarray:
+        heights = grid.sample(env.terrain.scene.walkable.height_at, env.base_pos, env.yaw)
+        return grid.encode(env.base_pos[:, 2], heights)
+
+    return ObsTerm("height_scan", len(pts), perm, np.ones(len(pts)), read)
+
+
+def _clock(env: Any) -> np.ndarray:
+    return np.stack([np.sin(2 * np.pi * env.phase), np.cos(2 * np.pi * env.phase)], 1)
+
+
+def _one(value: Callable[[Any], Any]) -> Callable[[Any], np.ndarray]:
+    """A per-robot scalar (or one shared value) as a (num_envs, 1) column."""
+    return lambda env: np.broadcast_to(np.asarray(value(env), dtype=float).reshape(-1, 1), (env.num_envs, 1))
+
+
+def teacher_obs_terms(grid: HeightScanGrid) -> list[ObsTerm]:
+    """The locomotion teacher's observation (paper appendix, "Observation Terms for Locomotion Teacher")."""
+    return [
+        ObsTerm("command", 2, np.arange(2), np.array([1.0, -1.0]), lambda e: e.commands),
+        ObsTerm("clock", 2, np.arange(2), np.array([-1.0, -1.0]), _clock),  # mirror = half a cycle later
+        _scan_term(grid),
+        _vec3("base_ang_vel", "xz", lambda e: e.base_ang_vel, 0.25),
+        _vec3("projected_gravity", "y", lambda e: e.gravity),
+        _joints("joint_pos", lambda e: e.q[:, :NUM_ACTIONS] - e.default_q),
+        _joints("joint_vel", lambda e: e.qd[:, :NUM_ACTIONS], 0.05),
+        _joints("last_action", lambda e: e.last_actions),
+        _vec3("base_lin_vel", "y", lambda e: e.base_lin_vel, 2.0),
+        _joints("joint_torque", lambda e: e.tau[:, :NUM_ACTIONS], 0.02),
+        _joints("joint_acc", lambda e: e.qdd[:, :NUM_ACTIONS], 0.001),
+        _feet("feet_vel", lambda e: e.feet_vel.reshape(e.num_envs, 6), 3, flip_y=True),
+        _feet("feet_force", lambda e: e.feet_force, scale=1 / 300.0, clip=(0.0, 3.0)),
+        _feet("feet_height", lambda e: e.feet_height, scale=5.0, clip=(-2.5, 5.0)),
+        _feet("feet_air_time", lambda e: e.air_time, clip=(0.0, 2.0)),
+        # torso mass delta, friction, CoM xyz, kp, kd, strength scale: only the CoM's y flips
+        ObsTerm("dynamics", 8, np.arange(8), np.array([1, 1, 1, -1, 1, 1, 1, 1], dtype=float),
+                lambda e: e.variant_params[e.backend.variant_of_env]),
+        ObsTerm("action_delay", 1, np.arange(1), np.ones(1), _one(lambda e: e.latency), 0.25),
+        ObsTerm("gain_blend", 1, np.arange(1), np.ones(1), _one(lambda e: e.gain_blend)),
+        _vec3("push_force", "y", lambda e: e.push[:, :3], 1 / 1000.0),
+        _vec3("push_torque", "xz", lambda e: e.push[:, 3:], 1 / 100.0),
+    ]
+
+
+OBS_CLIP = 50.0  # every term, after its own scale and clip
 
 
 class KuavoLocoEnv(VecEnv):
@@ -202,7 +262,7 @@ class KuavoLocoEnv(VecEnv):
         self.default_q = r.default_q[:NUM_ACTIONS]
         self.lower, self.upper = r.lower[:NUM_ACTIONS], r.upper[:NUM_ACTIONS]
         self.effort = r.effort_limit[:NUM_ACTIONS]
-        self.terms = self._obs_terms()
+        self.terms = teacher_obs_terms(self.scan_grid)
         self.obs_dim = sum(t.dim for t in self.terms)
         # per-env state
         self.state = np.zeros((n, self.backend.nstate))
@@ -286,6 +346,7 @@ class KuavoLocoEnv(VecEnv):
         self._flat_type = list(cfg.terrain.types).index("flat") if "flat" in cfg.terrain.types else -1
         self._type_p = self._type_shares(cfg)
         cfg.commands.validate()
+        cfg.rewards.validate(self.reward_terms)
         self.layout = self.backend.layout
         self.variants = variants
         self._kp_scale = self.variant_params[:, 5:6] * self.variant_params[:, 7:8]  # kp x strength
@@ -307,31 +368,6 @@ class KuavoLocoEnv(VecEnv):
             m.actuator_gainprm[:, 0] = self.kp[k]
             m.actuator_biasprm[:, 1] = -self.kp[k]
             m.actuator_biasprm[:, 2] = -self.kd[k]
-
-    def _obs_terms(self) -> list[ObsTerm]:
-        return [
-            ObsTerm("command", 2, np.arange(2), np.array([1.0, -1.0])),
-            ObsTerm("clock", 2, np.arange(2), np.array([-1.0, -1.0])),  # mirror = half a cycle later
-            _scan_term(self.scan_grid),
-            _vec3("base_ang_vel", "xz"),
-            _vec3("projected_gravity", "y"),
-            _joints("joint_pos"),
-            _joints("joint_vel"),
-            _joints("last_action"),
-            _vec3("base_lin_vel", "y"),
-            _joints("joint_torque"),
-            _joints("joint_acc"),
-            _feet("feet_vel", 3, flip_y=True),
-            _feet("feet_force"),
-            _feet("feet_height"),
-            _feet("feet_air_time"),
-            # torso mass delta, friction, CoM xyz, kp, kd, strength scale: only the CoM's y flips
-            ObsTerm("dynamics", 8, np.arange(8), np.array([1, 1, 1, -1, 1, 1, 1, 1], dtype=float)),
-            ObsTerm("action_delay", 1, np.arange(1), np.ones(1)),
-            ObsTerm("gain_blend", 1, np.arange(1), np.ones(1)),
-            _vec3("push_force", "y"),
-            _vec3("push_torque", "xz"),
-        ]
 
     @staticmethod
     def _type_shares(cfg: EnvConfig) -> np.ndarray | None:
@@ -563,21 +599,8 @@ class KuavoLocoEnv(VecEnv):
 
     def _observations(self) -> TensorDict:
         n = self.num_envs
-        clock = np.stack([np.sin(2 * np.pi * self.phase), np.cos(2 * np.pi * self.phase)], 1)
-        heights = self.scan_grid.sample(self.terrain.scene.walkable.height_at, self.base_pos, self.yaw)
-        scan = self.scan_grid.encode(self.base_pos[:, 2], heights)
-        v = self.backend.variant_of_env
-        dyn = self.variant_params[v].copy()
-        parts = [
-            self.commands, clock, scan, self.base_ang_vel * 0.25, self.gravity,
-            self.q[:, :NUM_ACTIONS] - self.default_q, self.qd[:, :NUM_ACTIONS] * 0.05, self.last_actions,
-            self.base_lin_vel * 2.0, self.tau[:, :NUM_ACTIONS] * 0.02, self.qdd[:, :NUM_ACTIONS] * 0.001,
-            self.feet_vel.reshape(n, 6), np.clip(self.feet_force / 300.0, 0, 3), np.clip(self.feet_height, -0.5, 1) * 5,
-            np.clip(self.air_time, 0, 2), dyn, self.latency[:, None] * 0.25, np.full((n, 1), self.gain_blend),
-            self.push[:, :3] / 1000.0,
-            self.push[:, 3:] / 100.0,
-        ]
-        obs = np.clip(np.concatenate(parts, 1), -50.0, 50.0).astype(np.float32)
+        parts = [term.value(self) for term in self.terms]
+        obs = np.clip(np.concatenate(parts, 1), -OBS_CLIP, OBS_CLIP).astype(np.float32)
         groups = {"policy": torch.from_numpy(obs)}
         if self.cfg.amp:
             from training.amp import amp_features
@@ -592,7 +615,7 @@ class KuavoLocoEnv(VecEnv):
         when exploration noise makes the regularisers large, ending the episode never pays."""
         cfg = self.cfg
         height = self.base_pos[:, 2] - self.ground_under_base
-        terminated = (height < 0.5) | (self.gravity[:, 2] > -0.5)
+        terminated = (height < cfg.rewards.fall_height) | (self.gravity[:, 2] > -cfg.rewards.fall_upright)
         shaping = np.zeros(self.num_envs)
         events = np.zeros(self.num_envs)
         terminated = self._terminations(terminated)

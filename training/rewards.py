@@ -34,11 +34,11 @@ def _tracking_lin_vel(e: "KuavoLocoEnv", _t) -> np.ndarray:
 
 
 def _tracking_ang_vel(e, _t) -> np.ndarray:
-    return np.exp(-((e.base_ang_vel[:, 2] - e.commands[:, 1]) ** 2) / 0.25)
+    return np.exp(-((e.base_ang_vel[:, 2] - e.commands[:, 1]) ** 2) / e.cfg.rewards.tracking_ang_sigma)
 
 
 def _moving(e) -> np.ndarray:
-    return np.abs(e.commands).max(1) > 0.05
+    return np.abs(e.commands).max(1) > e.cfg.rewards.moving_command
 
 
 def _gait_contact(e, _t) -> np.ndarray:
@@ -49,7 +49,7 @@ def _gait_contact(e, _t) -> np.ndarray:
 
 
 def _feet_air_time(e, _t) -> np.ndarray:
-    target = 0.5 * e.cfg.gait_period
+    target = e.cfg.rewards.air_time_fraction * e.cfg.gait_period
     rew = np.clip(e.first_contact_air_time, 0.0, target) - 0.5 * target
     return np.where(_moving(e), (rew * (e.first_contact_air_time > 0)).sum(1), 0.0)
 
@@ -57,30 +57,28 @@ def _feet_air_time(e, _t) -> np.ndarray:
 def _reference_pose(e, _t) -> np.ndarray:
     ref = e.ref.joint_targets(e.phase, e.commands[:, 0], e.commands[:, 1])
     err = np.square(e.q[:, :12] - ref[:, :12]).sum(1)
-    return np.exp(-err / 0.3)
+    return np.exp(-err / e.cfg.rewards.reference_pose_sigma)
 
 
 def _low_speed(e, _t) -> np.ndarray:
-    cmd = e.commands[:, 0]
-    return ((cmd > 0.2) & (e.base_lin_vel[:, 0] < 0.5 * cmd)).astype(float)
-
-
-CLEARANCE_LOOKAHEAD = np.array([0.0, 0.1, 0.2])  # m ahead of the sole centre, along the heading: toe and next tread
+    cmd, rc = e.commands[:, 0], e.cfg.rewards
+    return ((cmd > rc.low_speed_command) & (e.base_lin_vel[:, 0] < rc.low_speed_fraction * cmd)).astype(float)
 
 
 def _swing_clearance(e, _t) -> np.ndarray:
     swing = ~e.ref.stance_mask(e.phase) & _moving(e)[:, None]  # (N, 2)
     heading = np.stack([np.cos(e.yaw), np.sin(e.yaw)], 1)  # (N, 2)
-    ahead = e.feet_pos[:, :, None, :2] + CLEARANCE_LOOKAHEAD[None, None, :, None] * heading[:, None, None, :]
+    lookahead = np.asarray(e.cfg.rewards.clearance_lookahead)
+    ahead = e.feet_pos[:, :, None, :2] + lookahead[None, None, :, None] * heading[:, None, None, :]
     ground = e.terrain.scene.walkable.height_at(ahead[..., 0], ahead[..., 1]).max(-1)  # (N, 2)
     want = ground + e.ref.foot_heights(e.phase, e.commands[:, 0], e.commands[:, 1])
-    return (np.clip(want - e.feet_pos[..., 2], 0.0, 0.2) * swing).sum(1)
+    return (np.clip(want - e.feet_pos[..., 2], 0.0, e.cfg.rewards.clearance_max) * swing).sum(1)
 
 
 def _feet_distance(e, _t) -> np.ndarray:
     d = e.feet_pos[:, 0] - e.feet_pos[:, 1]
     lateral = -np.sin(e.yaw) * d[:, 0] + np.cos(e.yaw) * d[:, 1]
-    return np.clip(0.16 - lateral, 0.0, None)
+    return np.clip(e.cfg.rewards.feet_min_distance - lateral, 0.0, None)
 
 
 def _hip_deviation(e, _t) -> np.ndarray:
@@ -94,7 +92,7 @@ _TERMS: dict[str, Callable] = {
     "lin_vel_z": lambda e, _t: np.square(e.base_lin_vel[:, 2]),
     "ang_vel_xy": lambda e, _t: np.square(e.base_ang_vel[:, :2]).sum(1),
     "orientation": lambda e, _t: np.square(e.gravity[:, :2]).sum(1),
-    "base_height": lambda e, _t: np.square(e.base_pos[:, 2] - e.ground_under_base - 0.84),
+    "base_height": lambda e, _t: np.square(e.base_pos[:, 2] - e.ground_under_base - e.cfg.rewards.base_height_target),
     "joint_vel": lambda e, _t: np.square(e.qd[:, :N]).sum(1),
     "joint_acc": lambda e, _t: np.square(e.qdd[:, :N]).sum(1),
     "joint_torque": lambda e, _t: np.square(e.tau[:, :N]).sum(1),
@@ -103,7 +101,7 @@ _TERMS: dict[str, Callable] = {
     "action_smoothness": lambda e, _t: np.square(e.actions - 2 * e.last_actions + e.last_last_actions).sum(1),
     "joint_limit": lambda e, _t: (np.clip(e.q[:, :N] - e.upper, 0, None) + np.clip(e.lower - e.q[:, :N], 0, None)).sum(1),
     "feet_slide": lambda e, _t: (np.square(e.feet_vel[..., :2]).sum(-1) * e.contact).sum(1),
-    "contact_force": lambda e, _t: np.clip(e.feet_force - 700.0, 0, None).sum(1),
+    "contact_force": lambda e, _t: np.clip(e.feet_force - e.cfg.rewards.contact_force_limit, 0, None).sum(1),
     "gait_contact": _gait_contact,
     "feet_air_time": _feet_air_time,
     "reference_pose": _reference_pose,
@@ -136,8 +134,37 @@ class RewardConfig:
     tracking_sigma: float = 0.25
     # legged_gym's only_positive_rewards: the per-step sum of the shaping terms is clipped at zero
     only_positive: bool = True
+    # the terms' own parameters (legged_gym's where it has the term)
+    tracking_ang_sigma: float = 0.25  # rad^2/s^2, yaw-rate tracking kernel
+    moving_command: float = 0.05  # a command above this (m/s or rad/s) walks: the gait terms apply
+    air_time_fraction: float = 0.5  # feet_air_time pays swings up to this share of the gait period
+    reference_pose_sigma: float = 0.3  # rad^2 over the 12 leg joints
+    low_speed_command: float = 0.2  # m/s: low_speed applies above this command...
+    low_speed_fraction: float = 0.5  # ...to a robot slower than this share of it
+    clearance_lookahead: tuple[float, ...] = (0.0, 0.1, 0.2)  # m ahead of the sole centre: toe and next tread
+    clearance_max: float = 0.2  # m, the most one swing foot's shortfall counts
+    feet_min_distance: float = 0.16  # m, lateral distance of the feet below which feet_distance applies
+    base_height_target: float = 0.84  # m above the ground under the base
+    contact_force_limit: float = 700.0  # N per foot
+    # termination (a fall): the base lower than this over the ground under it, or tilted past the point
+    # where the body z axis keeps this much of the vertical (0.5: 60 deg)
+    fall_height: float = 0.5  # m
+    fall_upright: float = 0.5
 
     def validate(self, terms: dict[str, Callable] = REWARD_TERMS) -> None:
         unknown = set(self.weights) - set(terms)
         if unknown:
             raise ValueError(f"unknown reward terms {sorted(unknown)}; known: {sorted(terms)}")
+        positive = ("tracking_sigma", "tracking_ang_sigma", "reference_pose_sigma", "clearance_max",
+                    "base_height_target", "contact_force_limit", "fall_height")
+        for name in positive:
+            if not (isinstance(getattr(self, name), (int, float)) and 0.0 < getattr(self, name) < float("inf")):
+                raise ValueError(f"rewards.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        for name in ("air_time_fraction", "low_speed_fraction", "fall_upright"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"rewards.{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if not (self.moving_command >= 0.0 and self.low_speed_command >= 0.0 and self.feet_min_distance >= 0.0):
+            raise ValueError("rewards.moving_command, low_speed_command and feet_min_distance must be >= 0")
+        if not (self.clearance_lookahead and all(0.0 <= d <= 0.5 for d in self.clearance_lookahead)):
+            raise ValueError(f"rewards.clearance_lookahead must be distances in [0, 0.5] m, "
+                             f"got {self.clearance_lookahead!r}")
