@@ -15,9 +15,12 @@ The stand-ins (``zenoh`` for EtherCAT, IMU and depth) exist so the whole robot p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from drivers.robot import ROBOT, RobotDescription
+
+if TYPE_CHECKING:
+    from drivers.can.bus_manager import CanChannelConfig
 
 _IFACES = ("socketcan", "socketcand", "virtual")
 JOINT_BUSES = ("leju", "direct")
@@ -129,7 +132,7 @@ class RobotIO:
 
 
 
-def _can_channel(ch: dict[str, Any]) -> "CanChannelConfig":
+def _can_channel(ch: dict[str, Any]) -> CanChannelConfig:
     """A channel of the config; a real bus (socketcan) defaults to the LLD's 1 Mbit/s (2 Mbit/s FD data)."""
     from drivers.can.bus_manager import CanChannelConfig
 

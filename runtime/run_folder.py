@@ -1,9 +1,37 @@
-"""The run folder's pictures: the top view of a ``--sim`` run with its scene (trajectory.png)."""
+"""The run folder: summary.json, events.json, jitter.png and, for a ``--sim`` run, the top view with
+its scene (trajectory.png). flight.mcap is the recorder's (``runtime.recorder``)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+
+def path_length(traj: np.ndarray) -> float:
+    """Metres walked along a (t, x, y, yaw) trajectory."""
+    return float(np.linalg.norm(np.diff(traj[:, 1:3], axis=0), axis=1).sum()) if len(traj) > 1 else 0.0
+
+
+def bus_report(bus: Any) -> dict:
+    """The joint buses' counters (CAN: sent, lost, late, latency p50/p99) and last verdict."""
+    try:
+        h = bus.health()
+    except Exception as e:  # a bus that died must not cost the run folder
+        return {"ok": False, "reason": f"health() failed: {e!r}"}
+    return {"ok": h.ok, "reason": h.reason, "counters": h.counters}
+
+
+def write_run_folder(out: Path, summary: dict, events: list[dict], stats: Any, simulated: bool,
+                     traj: np.ndarray, scene: Any | None = None, goal: tuple[float, float, float] | None = None) -> None:
+    """Write the folder's files; the trajectory picture only with a scene to draw it on."""
+    out.mkdir(parents=True, exist_ok=True)
+    if scene is not None and len(traj):
+        plot_trajectory(scene, traj, out / "trajectory.png", goal)
+    stats.histogram_png(str(out / "jitter.png"), simulated=simulated)
+    (out / "events.json").write_text(json.dumps(events, indent=1, default=str))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
 
 
 def plot_trajectory(scene, traj: np.ndarray, path: Path, goal) -> None:

@@ -18,7 +18,6 @@ its other links. The node's own start-up gains are not documented; the hold gain
 from __future__ import annotations
 
 import logging
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 

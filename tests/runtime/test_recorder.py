@@ -188,7 +188,7 @@ def test_a_sigkilled_runtime_leaves_a_recording_the_standard_reader_reads_after_
     run = start(60)
     flight = out / "flight.mcap"
     deadline = time.monotonic() + 60
-    while not (flight.exists() and flight.stat().st_size > 100_000):  # a few seconds of ticks
+    while not (flight.exists() and flight.stat().st_size > 300_000):  # a few seconds of ticks (about 2 KB each)
         assert time.monotonic() < deadline and run.poll() is None, "the run did not record"
         time.sleep(0.2)
     run.send_signal(signal.SIGKILL)
