@@ -1,8 +1,9 @@
 """The hard-timed control loop: a dedicated thread ticking on absolute deadlines.
 
-Each tick: wake (sleep until ``spin_us`` before the deadline, then spin), observe (latest joint
-state, IMU, pose and exteroception; watchdogs; fall check), decide (state machine, policy in
-WALK), filter (safety layer), send. Wake, observe, infer and send times are recorded per tick.
+Each tick: wake (sleep until ``spin_us`` before the deadline, then spin), observe (the latest joint
+state, IMU and pose), decide (e-stop, watchdogs, bus health, fall, the slow side's requests), infer
+(the policy in WALK, towards the goal ``runtime.goals`` keeps), send (the state machine's command
+through the safety layer). Wake, observe, infer and send times are recorded per tick.
 A tick that wakes later than ``overrun_ms`` re-sends the last safe command instead of computing;
 ``overruns_to_damp`` consecutive ones damp the robot. An e-stop does not wait for a tick: the
 caller's thread puts damping on the bus at once (on the wall clock), and every later send of the
@@ -19,7 +20,6 @@ import gc
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
@@ -31,6 +31,7 @@ from drivers.robot import ROBOT, RobotDescription
 from policy.contract import PolicyContract, pose_command
 from runtime.clock import Clock, WallClock
 from runtime.config import RuntimeConfig
+from runtime.goals import Goal, GoalKeeper
 from runtime.latch import LatchFile
 from runtime.policy_runner import PolicyRunner
 from runtime.safety import SafetyLayer, check_watchdogs
@@ -80,16 +81,6 @@ class ExteroSource(Protocol):
 
 
 @dataclass
-class Goal:
-    x: float
-    y: float
-    yaw: float
-    budget_s: float
-    t_set: float  # the runtime clock's seconds
-    halt: str | None = None  # why the goal is where the robot was: a halt (``ControlLoop.halt``)
-
-
-@dataclass
 class LoopState:
     """What the slow tasks (status, teleop, telemetry) read; written by the control thread only."""
 
@@ -103,6 +94,20 @@ class LoopState:
     goal_reached: bool = False
     time_to_goal_s: float | None = None
     fell: bool = False
+
+
+@dataclass
+class Observed:
+    """What one tick read of its inputs (the observe phase), for the phases after it."""
+
+    now_ns: int
+    js: Any  # the joint bus's latest JointState, or None
+    imu: tuple[int, int, Any] | None
+    pose: tuple[int, np.ndarray, np.ndarray] | None
+    ages: dict[str, float | None]  # ms
+    q: np.ndarray
+    gravity: np.ndarray
+    yaw: float
 
 
 class ControlLoop:
@@ -127,10 +132,7 @@ class ControlLoop:
         self._immediate_estop = not getattr(self.clock, "simulated", False)  # lockstep: the tick is the instant
         self.latch = latch
         self._stop = threading.Event()
-        self._goal: Goal | None = None
-        self._halt_reason: str | None = None  # a halt asked for, for the control thread to place
-        self._halt_track: deque[tuple[float, float, float, float]] = deque()  # (t, x, y, yaw) while halting
-        self._goal_lock = threading.Lock()
+        self.goals = GoalKeeper(cfg)
         self._thread: threading.Thread | None = None
         self._last_cmd: JointCommand | None = None
         self._consecutive_overruns = 0
@@ -167,45 +169,16 @@ class ControlLoop:
         return cmd
 
     def set_goal(self, goal: Goal | None) -> None:
-        with self._goal_lock:
-            self._goal = goal
-            self._halt_reason = None
-
-    def _replace_goal(self, old: Goal, new: Goal | None) -> bool:
-        """The control thread's own goal change, unless the slow side set another goal meanwhile."""
-        with self._goal_lock:
-            if self._goal is not old:
-                return False
-            self._goal, self._halt_reason = new, None
-            return True
-
-    def _halt_motion(self, t: float) -> tuple[float, float]:
-        """Mean ground speed and yaw rate over the last ``halt_window_s`` of a halt (inf until then)."""
-        track = self._halt_track
-        while len(track) > 1 and track[1][0] <= t - self.cfg.halt_window_s:
-            track.popleft()
-        t0, x0, y0, yaw0 = track[0]
-        if t - t0 < self.cfg.halt_window_s - 1e-6:
-            return float("inf"), float("inf")
-        _, x, y, yaw = track[-1]
-        turned = abs((yaw - yaw0 + np.pi) % (2 * np.pi) - np.pi)
-        return float(np.hypot(x - x0, y - y0) / (t - t0)), float(turned / (t - t0))
+        self.goals.set(goal)
 
     def halt(self, reason: str) -> bool:
-        """Stop walking the way the policy stops at a goal: from the next tick the goal is where the robot
-        is, and the loop STANDs once it stands still (``halt_speed_m_s``, ``halt_turn_rad_s``), or ``halt_s``
-        later. False, and nothing changes, when no goal is being walked or it is already halting."""
-        with self._goal_lock:
-            if self._goal is None or self._goal.halt is not None or self._halt_reason is not None:
-                return False
-            self._halt_reason = reason
-            return True
+        """Stop walking the way the policy stops at a goal (``runtime.goals``); False when no goal is
+        being walked or it is already halting."""
+        return self.goals.halt(reason)
 
     @property
     def halting(self) -> bool:
-        """A halt is asked for or under way (the loop STANDs when it ends)."""
-        with self._goal_lock:
-            return self._halt_reason is not None or (self._goal is not None and self._goal.halt is not None)
+        return self.goals.halting
 
     def start(self) -> None:
         self.clock.attach()  # before the thread runs: a simulated clock must not move on without it
@@ -327,24 +300,34 @@ class ControlLoop:
         return self.sm.reason if self.sm.mode == Mode.DAMP else None
 
     def _tick(self, wake: float, lateness: float) -> None:
-        now_ns = self.clock.now_ns()
         w_wake = time.perf_counter()
-        sm = self.sm
-        # -- observe
-        js = self.bus.latest()
-        imu = self.imu.latest()
+        seen = self._observe()
+        t_obs = time.perf_counter()
+        self._decide(seen, wake)
+        policy_targets = self._infer(seen, wake)
+        t_inf = time.perf_counter()
+        cmd = self._send(self._command(seen.q, policy_targets, wake))
+        self._heartbeat(True)
+        t_send = time.perf_counter()
+        self._account(seen, wake, lateness, cmd, policy_targets, (w_wake, t_obs, t_inf, t_send))
+
+    def _observe(self) -> Observed:
+        now_ns = self.clock.now_ns()
+        js, imu = self.bus.latest(), self.imu.latest()
         pose = self.pose_src.latest() if self.pose_src is not None else None
         ages = {"joint_state": None if js is None else (now_ns - js.stamp_ns) / 1e6,
                 "imu": None if imu is None else (now_ns - imu[0]) / 1e6,
                 "odometry": None if pose is None else (now_ns - pose[0]) / 1e6}
         q = js.q if js is not None else np.zeros(self.robot.num_joints)
         gravity, yaw = (quat_gravity_yaw(imu[2].quat) if imu is not None else (np.array([0, 0, -1.0]), 0.0))
-        base_pos = pose[1] if pose is not None else None
         if pose is not None:
             _, yaw = quat_gravity_yaw(pose[2])
-            self.state.pose = (float(base_pos[0]), float(base_pos[1]), yaw)
-        t_obs = time.perf_counter()
-        # -- decide: e-stop first, then watchdogs, falls, requests
+            self.state.pose = (float(pose[1][0]), float(pose[1][1]), yaw)
+        return Observed(now_ns, js, imu, pose, ages, q, gravity, yaw)
+
+    def _decide(self, seen: Observed, wake: float) -> None:
+        """E-stop first, then the watchdogs, the bus, a fall, and the slow side's requests."""
+        sm, js, q, ages = self.sm, seen.js, seen.q, seen.ages
         if self._estop.is_set():
             if sm.mode != Mode.DAMP:
                 self._fault("e-stop", wake, q)
@@ -369,8 +352,8 @@ class ControlLoop:
                 self._bus_unhealthy_since = self._bus_unhealthy_since or wake
                 if (wake - self._bus_unhealthy_since) * 1e3 >= self.cfg.watchdogs.joint_state.max_age_ms:
                     self._fault(f"joint bus: {health.reason}", wake, q)
-        if imu is not None and sm.mode in (Mode.STAND, Mode.WALK, Mode.STANDUP):
-            fall = self.safety.fallen(gravity, None)
+        if seen.imu is not None and sm.mode in (Mode.STAND, Mode.WALK, Mode.STANDUP):
+            fall = self.safety.fallen(seen.gravity, None)
             if fall is not None:
                 self.state.fell = True
                 self._fault("fall: " + fall, wake, q)
@@ -387,28 +370,35 @@ class ControlLoop:
             if ok and op == "walk" and self.policy is not None:
                 self.policy.reset()
                 self._walk_started = wake
-        # -- infer
-        policy_targets = None
+
+    def _infer(self, seen: Observed, wake: float) -> np.ndarray | None:
         self._seen = None
-        if sm.mode == Mode.WALK and self.policy is not None:
-            policy_targets = self._policy_targets(js, imu, base_pos, yaw, gravity, wake)
-        t_inf = time.perf_counter()
+        if self.sm.mode != Mode.WALK or self.policy is None:
+            return None
+        base_pos = seen.pose[1] if seen.pose is not None else None
+        return self._policy_targets(seen.js, seen.imu, base_pos, seen.yaw, seen.gravity, wake)
+
+    def _command(self, q: np.ndarray, policy_targets: np.ndarray | None, wake: float) -> JointCommand:
+        """The state machine's command, through the safety filter unless damped or passive."""
         c = self.policy.contract if self.policy is not None else None
-        cmd = sm.command(wake, q, policy_targets, None if c is None else np.asarray(c.kp),
-                         None if c is None else np.asarray(c.kd))
-        if sm.mode not in (Mode.DAMP, Mode.PASSIVE):
+        cmd = self.sm.command(wake, q, policy_targets, None if c is None else np.asarray(c.kp),
+                              None if c is None else np.asarray(c.kd))
+        if self.sm.mode not in (Mode.DAMP, Mode.PASSIVE):
             cmd = self.safety.filter(cmd, q, self.cfg.period_s)
-        # -- send
-        cmd = self._send(cmd)
-        self._heartbeat(True)
-        t_send = time.perf_counter()
-        s2c = None if js is None else (now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
-        self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c, ages["joint_state"], ages["imu"])
-        st = self.state
+        return cmd
+
+    def _account(self, seen: Observed, wake: float, lateness: float, cmd: JointCommand,
+                 policy_targets: np.ndarray | None, marks: tuple[float, float, float, float]) -> None:
+        """The tick's statistics, the state the slow side reads, and the flight recorder's record."""
+        w_wake, t_obs, t_inf, t_send = marks
+        js, sm, st = seen.js, self.sm, self.state
+        s2c = None if js is None else (seen.now_ns - js.stamp_ns) / 1e6 + (t_send - w_wake) * 1e3
+        self.stats.tick(lateness, t_obs - w_wake, t_inf - t_obs, t_send - t_inf, s2c, seen.ages["joint_state"],
+                        seen.ages["imu"])
         st.mode, st.reason, st.ticks = sm.mode.value, sm.reason, st.ticks + 1
         if self.recorder is not None:
-            goal = self._goal
-            self.recorder.record_tick(t=wake, state=sm.mode.value, q=q, targets=cmd.q, kp=cmd.kp,
+            goal, pose = self.goals.goal, seen.pose
+            self.recorder.record_tick(t=wake, state=sm.mode.value, q=seen.q, targets=cmd.q, kp=cmd.kp,
                                       base=None if pose is None else np.concatenate([pose[1][:3], pose[2]]),
                                       goal=None if goal is None else (goal.x, goal.y, goal.yaw),
                                       goal_distance=st.goal_distance, perception=self._seen,
@@ -419,10 +409,8 @@ class ControlLoop:
                                       pose=st.pose, faults=st.faults[-1:] if st.faults else [])
 
     def _policy_targets(self, js, imu, base_pos, yaw, gravity, t: float) -> np.ndarray | None:
-        with self._goal_lock:
-            goal, halt = self._goal, self._halt_reason
-        if goal is None or base_pos is None or self.extero is None:
-            self.sm.request("stand", t, js.q, "no goal" if goal is None else "no pose/exteroception")
+        if self.goals.goal is None or base_pos is None or self.extero is None:
+            self.sm.request("stand", t, js.q, "no goal" if self.goals.goal is None else "no pose/exteroception")
             return None
         scan = self.extero.height_scan(base_pos, yaw)
         depth = self.extero.depth()
@@ -430,45 +418,25 @@ class ControlLoop:
             self.sm.request("stand", t, js.q, "exteroception unavailable")
             return None
         self._seen = {"height_scan": scan[1], "depth": depth[1]}  # what the policy saw, for the recorder
-        dist = float(np.hypot(goal.x - base_pos[0], goal.y - base_pos[1]))
-        self.state.goal_distance = dist
-        time_left = goal.budget_s - (t - goal.t_set)
-        if goal.halt is not None:
-            self._halt_track.append((t, float(base_pos[0]), float(base_pos[1]), yaw))
-            speed, turn = self._halt_motion(t)
-            still = speed < self.cfg.halt_speed_m_s and turn < self.cfg.halt_turn_rad_s
-            if (t - goal.t_set >= self.cfg.halt_s or still) and self._replace_goal(goal, None):
-                measured = np.isfinite(speed)  # not yet over a whole window (halt_s 0): unknown, not infinite
-                self.on_event("halted", {"reason": goal.halt, "goal_distance": dist, "time_s": t - goal.t_set,
-                                         "speed_m_s": speed if measured else None, "turn_rad_s": turn if measured else None})
-                self.sm.request("stand", t, js.q, goal.halt)
-                return None
-        elif dist < self.cfg.goal_tolerance_m or halt is not None or time_left < -self.cfg.budget_grace_s:
-            # at the goal as at a spent budget or a cancel: the policy stops the robot where it is, then STAND.
-            # Switching to the PD hold at walking speed, mid-stride, can topple it (seen at a goal on flat)
-            if dist < self.cfg.goal_tolerance_m and halt is None:
-                halt = "goal reached"
-                self.state.goal_reached = True
-                self.state.time_to_goal_s = t - goal.t_set
-                self.on_event("goal_reached", {"distance": dist, "time_s": t - goal.t_set})
-            elif halt is None:
-                halt = "time budget exhausted"
-                self.on_event("goal_timeout", {"distance": dist, "budget_s": goal.budget_s})
-            # the budget a goal this near gets (time left, as the policy sees it, as at any new goal)
-            budget = float(self.policy.contract.default_time_budget(0.0))
-            here = Goal(float(base_pos[0]), float(base_pos[1]), yaw, budget, t, halt)
-            if self._replace_goal(goal, here):
-                self._halt_track.clear()
-                self.on_event("halting", {"reason": halt, "goal_distance": dist, "halt_s": self.cfg.halt_s})
-            # this tick walks towards the halt's goal (or the slow side's new one): the next decides afresh
-            return self._policy_targets(js, imu, base_pos, yaw, gravity, t)
-        cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
         contract = self.policy.contract
+        step = self.goals.step(t, float(base_pos[0]), float(base_pos[1]), yaw,
+                               float(contract.default_time_budget(0.0)))
+        for kind, data in step.events:
+            self.on_event(kind, data)
+        if step.distance is not None:
+            self.state.goal_distance = step.distance
+        if step.reached_after_s is not None:
+            self.state.goal_reached, self.state.time_to_goal_s = True, step.reached_after_s
+        goal = step.goal
+        if goal is None:
+            self.sm.request("stand", t, js.q, step.stand)
+            return None
+        cmd = pose_command(base_pos[None, :2], np.array([yaw]), np.array([[goal.x, goal.y]]), np.array([goal.yaw]))
         n = len(contract.joint_names)
         # the gait clock runs on time since WALK began: a late tick does not slow the gait down
         walk_steps = np.array([round((t - self._walk_started) / contract.dt)])
         action = self.policy.infer(pose_cmd=cmd, base_ang_vel=imu[2].gyro[None], projected_gravity=gravity[None],
                                    joint_pos=js.q[None, :n], joint_vel=js.qd[None, :n],
-                                   time_left=np.array([max(time_left, 0.0)]), walk_steps=walk_steps,
+                                   time_left=np.array([max(step.time_left, 0.0)]), walk_steps=walk_steps,
                                    height_scan=scan[1][None], depth=depth[1][None])
         return self.policy.targets(action)

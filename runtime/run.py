@@ -24,7 +24,8 @@ from drivers.robot import ROBOT
 from runtime.arguments import DEFAULT_POLICY, parse_goal
 from runtime.clock import Clock, ClockStopped, SimClock, WallClock
 from runtime.config import RuntimeConfig, config_dict
-from runtime.control import ControlLoop, Goal, default_goal_budget, freeze_startup_heap
+from runtime.control import ControlLoop, default_goal_budget, freeze_startup_heap
+from runtime.goals import Goal
 from runtime.state_machine import Mode
 
 log = logging.getLogger("guidewalk")

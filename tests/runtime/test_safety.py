@@ -225,7 +225,7 @@ def test_consecutive_overruns_damp():
 
 
 def test_a_halt_is_asked_for_once_per_goal_and_a_second_one_changes_nothing():
-    from runtime.control import Goal
+    from runtime.goals import Goal
 
     loop = ControlLoop(RuntimeConfig(), _SlowBus(), _Imu())  # never started: only the slow side's API
     assert not loop.halt("cancel a") and not loop.halting  # no goal, nothing to halt
