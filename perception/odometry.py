@@ -14,26 +14,9 @@ rotation. ICP is point-to-plane against a map of planar voxel patches (``PlaneMa
 Geman-McClure kernel, the gyro rotation as a prior term, and solution remapping for horizontal
 directions no steep surface constrains (``point_to_plane``).
 
-Why not kiss-icp's own point-to-point ICP. Measured on the emulated MID-360 (200k pts/s, torso
-mount, course scene, 0.6 m/s): the floor fills ~90 % of each scan, and point-to-point ICP on it
-slides towards a standstill once the per-scan motion (6 cm) is below the map's point spacing.
-Plain kiss-icp (v = 0.25 m) was 0.3 m off after one static scan and 1.1 m after five; with an
-exact rotation prior it was 3.7 m off after the first 9 m. Leaving the ground out of its input
-and adding the gyro prior gave, over one 13.9 m lap, 4.8 / 2.8 / 27 % final drift at
-v = 0.15 / 0.25 / 0.4 m (max 9.7 / 14.8 / 31 %), and results that jumped with any parameter. In
-a walled room (same path) it drifted 7 cm over 9 m (max 15 cm, 2.5 deg); point-to-plane 0.7 cm
-(max 2.5 cm, 0.24 deg). Here a floor constrains only z, roll and pitch.
-
-Voxel size (plane patches), measured with ``python -m bench.perception --voxels 0.2,0.3,0.5``
-(two laps, 27.8 m, 200k pts/s, 0.1 m source voxels, loaded 2-vCPU box):
-  v = 0.2 m: final drift 0.07 %, max 2.9 %, max yaw error 0.7 deg, scan p50 46 ms, p99 109 ms, 1 jump;
-  v = 0.3 m: final drift 0.10 %, max 0.57 %, max yaw error 0.9 deg, scan p50 29-32 ms, p99 54 ms;
-  v = 0.5 m: final drift 0.02 %, max 1.1 %, max yaw error 0.3 deg, scan p50 27 ms, p99 54 ms.
-0.3 m has the smallest worst-case position error at nearly the cost of 0.5 m; smaller patches
-hold too few points for a clean plane in 2 cm noise, larger ones bend round the post and edges.
-Patches cannot represent features much smaller than a voxel: 10 cm stair risers and ramp sides
-give no steep patch, so stairs_up, slope_up and an open floor are degenerate (flagged) and x, y
-follow the constant-velocity prediction there.
+Why point-to-plane and not kiss-icp's own point-to-point ICP, and why 0.3 m plane patches: the
+floor fills ~90 % of a scan and point-to-point ICP on it slides towards a standstill; the figures
+are in ``docs/perception.md``.
 
 Pose between scans (``pose_at``/``latest``): orientation integrates the bias-corrected gyro from
 the last scan's orientation (with the last scan's extrinsic); position follows the last scan's

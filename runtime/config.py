@@ -92,9 +92,8 @@ class RuntimeConfig:
     budget_grace_s: float = 2.0  # WALK past the goal's time budget by this much -> halt
     # halt (a spent budget, a teleop cancel): the goal moves to where the robot is, with the budget of a
     # goal that near, and the loop STANDs once the robot's mean speed and yaw rate over halt_window_s are
-    # below halt_speed_m_s and halt_turn_rad_s, or halt_s later. STAND straight from a walk at speed falls:
-    # the shipped student, lockstep rig, flat, budgets 0.5-8 s, fell after all 10 such STANDs; halting, it
-    # fell in 3 of the 10, each before the STAND (the goal moved 1 m ahead instead: 2 of 4). halt_s 0: STAND at once.
+    # below halt_speed_m_s and halt_turn_rad_s, or halt_s later (runtime.goals). STAND straight from a
+    # walk at speed falls (docs/safety_chain.md, halts). halt_s 0: STAND at once.
     halt_speed_m_s: float = 0.1
     halt_turn_rad_s: float = 0.1
     halt_window_s: float = 0.5

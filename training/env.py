@@ -56,10 +56,9 @@ class CommandConfig:
     straight_fraction: float = 0.0
     straight_wz: float = 0.2
     # Heading hold (legged_gym's heading commands), 1/s: a walking robot's yaw-rate command gains
-    # heading_gain x (the heading its drawn yaw rate would have reached - its heading), within wz. With
-    # open-loop rates a turn off the command cost only the seconds of turning: teacher 2400, sent
-    # straight at level-1 stairs, turned at the first riser and walked along it (24 of 40 robots,
-    # 1.5-4.7 m sideways). Held, a robot turned away is told to turn back for as long as it is away.
+    # heading_gain x (the heading its drawn yaw rate would have reached - its heading), within wz, so a
+    # robot turned away is told to turn back for as long as it is away; with open-loop rates a turn off
+    # the command cost only the seconds of turning (docs/training_recipe.md, heading hold).
     heading_gain: float = 0.0
 
     def validate(self) -> None:

@@ -1,6 +1,6 @@
 """A planned walking reference for the Kuavo: foot and pelvis plans through analytic leg IK.
 
-Why planned and not a hand-tuned joint oscillator: the training notes (reference/training.md §9) found
+Why planned and not a hand-tuned joint oscillator: the training notes (training.md §9, docs/references.md) found
 that open-loop joint patterns walk backwards or step in place, so the reference here is built the
 way a model-based walker is: a pelvis moving at the commanded twist, level soles that stay fixed on
 the ground in stance and follow a smooth swing in between, and our own leg geometry inverted

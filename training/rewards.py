@@ -9,8 +9,8 @@ paper's regularisers, the gait priors that make a humanoid gait reachable on a C
   command, so forward stepping is the easy direction rather than standing (training.md §9);
 - ``low_speed``: penalty for moving much slower than the command (the standing trap);
 - ``swing_clearance``: a swing foot no lower than the reference's swing height over the highest
-  ground just ahead of it. The reference lifts 8 cm over flat ground; at teacher iteration 1100
-  robots walked their toes into level-2 (8 cm) risers, stood there and fell backwards.
+  ground just ahead of it: the reference lifts 8 cm over flat ground, no higher than a level-2 riser,
+  into which robots otherwise walk their toes (docs/training_recipe.md).
 AMP's style reward is mixed in by the algorithm (``training.amp``), not here.
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The Leju hardware node's DDS types and topics, written from the documented layout
-(``shared/reference/leju_sdk.md`` §1): module ``leju::msgs``, every struct ``@final`` and keyless,
+(``leju_sdk.md`` §1, docs/references.md): module ``leju::msgs``, every struct ``@final`` and keyless,
 member names, order and types exactly as the vendor's, samples XCDR1 little endian.
 
 The vendor ships no IDL; these classes are the IDL (cyclonedds' Python IDL dataclasses), so a name,
