@@ -67,7 +67,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "tcp/127.0.0.1:7451; off loopback only tls/HOST:PORT with the config's teleop TLS files)")
     p.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="serve a live view in Foxglove (WebSocket protocol) on ws://127.0.0.1:PORT (default 8765; "
-                        "0 picks a free port); docs/foxglove_layout.json is its layout, for a recording too")
+                        "1024-65535, or 0 for a free port); docs/foxglove_layout.json is its layout, for a "
+                        "recording too")
     p.add_argument("--no-status", action="store_true", help="no live status line")
     p.add_argument("--print-service", action="store_true", help="print a systemd unit for this runtime and exit")
     return p.parse_args(argv)
@@ -83,6 +84,13 @@ def parse_goal(text: str | None) -> tuple[float, float, float] | None:
     if not all(np.isfinite([x, y, yaw])):
         raise ValueError("--goal must be finite")
     return x, y, yaw
+
+
+def check_foxglove_port(port: int) -> int:
+    """A TCP port the Foxglove server may bind: 1024-65535 (no privileged ports), or 0 for any free one."""
+    if not isinstance(port, int) or isinstance(port, bool) or not (port == 0 or 1024 <= port <= 65535):
+        raise ValueError(f"foxglove port must be 0 or in 1024-65535, got {port!r}")
+    return port
 
 
 def checked_config(args: argparse.Namespace) -> RuntimeConfig:
@@ -102,6 +110,8 @@ def checked_config(args: argparse.Namespace) -> RuntimeConfig:
 
         DdsConfig(args.dds_domain).validate(loopback_only=True)
     parse_goal(args.goal)
+    if args.foxglove is not None:
+        check_foxglove_port(args.foxglove)
     if args.sim:
         from runtime.sim_link import scene_params
 

@@ -1,8 +1,9 @@
 """``guidewalk-run``: the GuideWalk runtime (on the robot, or ``--sim`` against the MuJoCo emulator).
 
 The command line (``runtime.arguments``), then one run (``runtime.run``). Exit status: 0 for a goal
-reached, ``--duration``, SIGINT/SIGTERM; 1 for a run that ended in a fault; 2 for arguments or a
-config refused before anything opened.
+reached, ``--duration``, SIGINT/SIGTERM; 1 for a run that ended in a fault; 2 for a run refused before
+it armed: arguments or a config (before anything opens), a port in use, a driver that did not start,
+a failed preflight or a hardware node that never reported ready.
 """
 from __future__ import annotations
 

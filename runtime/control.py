@@ -138,6 +138,7 @@ class ControlLoop:
         self._consecutive_overruns = 0
         self._walk_started: float | None = None
         self._seen: dict[str, np.ndarray] | None = None  # the height scan and depth the policy saw this tick
+        self._halt_budget_s: float | None = None
         self.required_inputs = {"joint_state", "imu"}
         self.rt_report: dict | None = None
         self._bus_unhealthy_since: float | None = None
@@ -399,7 +400,7 @@ class ControlLoop:
         if self.recorder is not None:
             goal, pose = self.goals.goal, seen.pose
             self.recorder.record_tick(t=wake, state=sm.mode.value, q=seen.q, targets=cmd.q, kp=cmd.kp,
-                                      base=None if pose is None else np.concatenate([pose[1][:3], pose[2]]),
+                                      base=None if pose is None else (*pose[1][:3], *pose[2]),
                                       goal=None if goal is None else (goal.x, goal.y, goal.yaw),
                                       goal_distance=st.goal_distance, perception=self._seen,
                                       action=None if self.policy is None else self.policy.last_action,
@@ -419,8 +420,9 @@ class ControlLoop:
             return None
         self._seen = {"height_scan": scan[1], "depth": depth[1]}  # what the policy saw, for the recorder
         contract = self.policy.contract
-        step = self.goals.step(t, float(base_pos[0]), float(base_pos[1]), yaw,
-                               float(contract.default_time_budget(0.0)))
+        if self._halt_budget_s is None:  # the budget a goal this near gets: a halt's goal shows the policy this
+            self._halt_budget_s = float(contract.default_time_budget(0.0))
+        step = self.goals.step(t, float(base_pos[0]), float(base_pos[1]), yaw, self._halt_budget_s)
         for kind, data in step.events:
             self.on_event(kind, data)
         if step.distance is not None:

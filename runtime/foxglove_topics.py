@@ -8,7 +8,8 @@ their messages from :func:`tick_messages` and :func:`event_messages`, so one Fox
 Frames: ``world`` (odometry) -> ``base_link`` (the base pose) -> every link of the robot description,
 one transform per joint as robot_state_publisher would send from the URDF (origin, then the joint's
 rotation), plus the fixed ``depth_camera`` and ``lidar`` frames. The height scan is a grid in the
-``base_yaw`` frame, in metres of terrain height, decoded from the policy's encoding.
+``base_yaw`` frame placed at world z = 0, its cells the terrain height in metres (world z), decoded
+from the policy's encoding; the depth image is in metres, decoded from the policy's normalisation.
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from foxglove import messages as fg
 
 from drivers.kinematics import rpy_matrix
 from drivers.robot import ROBOT, RobotDescription
+from perception.depth import DepthTransform
 from perception.height_scan import HeightScanGrid
 
 WORLD, BASE, BASE_YAW = "world", "base_link", "base_yaw"
@@ -161,10 +163,10 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
 
 
 def height_grid(ts: fg.Timestamp, encoded: np.ndarray, base_z: float, grid: HeightScanGrid) -> fg.Grid:
-    """The encoded 17x11 scan as terrain height (m, world z) on a grid in the base_yaw frame.
+    """The encoded 17x11 scan as terrain height (m, world z) on a grid in the base_yaw frame, at world z 0.
 
-    Clipped cells (terrain more than ``offset - clip/scale`` below or above the base) read NaN, so
-    the view never shows a clip limit as terrain.
+    Clipped cells (terrain more than ``offset + clip/scale`` below the base or ``clip/scale - offset``
+    above it) read NaN, so the view never shows a clip limit as terrain.
     """
     enc = np.asarray(encoded, dtype=np.float32).reshape(grid.nx, grid.ny)
     h = (base_z - grid.offset - enc / grid.scale).astype(np.float32)
@@ -172,7 +174,7 @@ def height_grid(ts: fg.Timestamp, encoded: np.ndarray, base_z: float, grid: Heig
     dx = (grid.x_max - grid.x_min) / (grid.nx - 1)
     dy = (grid.y_max - grid.y_min) / (grid.ny - 1)
     cells = np.ascontiguousarray(h.T)  # Foxglove rows run along the grid's y, cells along its x
-    corner = (grid.x_min - dx / 2, grid.y_min - dy / 2, 0.0)
+    corner = (grid.x_min - dx / 2, grid.y_min - dy / 2, -base_z)  # the frame is at the base: the grid on the ground
     return fg.Grid(timestamp=ts, frame_id=BASE_YAW, pose=fg.Pose(
         position=fg.Vector3(x=corner[0], y=corner[1], z=corner[2]), orientation=_quat(1, 0, 0, 0)),
         column_count=grid.nx, cell_size=fg.Vector2(x=dx, y=dy), row_stride=4 * grid.nx, cell_stride=4,
@@ -180,9 +182,10 @@ def height_grid(ts: fg.Timestamp, encoded: np.ndarray, base_z: float, grid: Heig
         data=cells.tobytes())
 
 
-def depth_image(ts: fg.Timestamp, depth: np.ndarray) -> fg.RawImage:
-    """The policy's depth input (metres, after the runtime's filter) as a 32FC1 image."""
-    img = np.ascontiguousarray(np.asarray(depth, dtype=np.float32).reshape(np.shape(depth)[-2:]))
+def depth_image(ts: fg.Timestamp, depth: np.ndarray, transform: DepthTransform = DepthTransform()) -> fg.RawImage:
+    """The policy's depth input as a 32FC1 image in metres (its normalisation undone)."""
+    obs = np.asarray(depth, dtype=np.float32).reshape(np.shape(depth)[-2:])
+    img = np.ascontiguousarray(transform.to_metres(obs), dtype=np.float32)
     return fg.RawImage(timestamp=ts, frame_id=CAMERA_FRAME, width=img.shape[1], height=img.shape[0],
                        encoding="32FC1", step=4 * img.shape[1], data=img.tobytes())
 

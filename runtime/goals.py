@@ -126,5 +126,6 @@ class GoalKeeper:
         # this tick walks towards the halt's goal (or the slow side's new one): the next decides afresh
         then = self.step(t, x, y, yaw, halt_budget_s)
         then.events[:0] = events
-        then.reached_after_s = reached
+        if then.reached_after_s is None:  # the slow side's new goal may have been reached on this tick too
+            then.reached_after_s = reached
         return then

@@ -8,31 +8,22 @@ remote operator reaches it through an SSH tunnel (``ssh -L 8765:127.0.0.1:8765 r
 from __future__ import annotations
 
 import logging
-import threading
 
 import foxglove
 
+from runtime.arguments import check_foxglove_port
 from runtime.foxglove_topics import Message, TopicSchema, topic_table
 
 log = logging.getLogger(__name__)
 HOST = "127.0.0.1"
-DEFAULT_PORT = 8765
-
-
-def check_port(port: int) -> int:
-    """A TCP port the server may bind: 1024-65535 (no privileged ports), or 0 for any free one."""
-    if not isinstance(port, int) or isinstance(port, bool) or not (port == 0 or 1024 <= port <= 65535):
-        raise ValueError(f"foxglove port must be 0 or in 1024-65535, got {port!r}")
-    return port
 
 
 class LiveView:
     """A Foxglove WebSocket server on 127.0.0.1 with every topic of the view announced up front."""
 
-    def __init__(self, port: int = DEFAULT_PORT, name: str = "guidewalk-run") -> None:
-        check_port(port)
+    def __init__(self, port: int = 8765, name: str = "guidewalk-run") -> None:
+        check_foxglove_port(port)
         self._context = foxglove.Context()
-        self._lock = threading.Lock()
         self._stats = {"published": 0, "errors": 0}
         self._server = foxglove.start_server(name=name, host=HOST, port=port, context=self._context)
         # announced before the first tick, so a client subscribes to a topic before it first carries data
@@ -51,13 +42,9 @@ class LiveView:
 
     def publish(self, messages: list[Message], log_ns: int) -> None:
         """Log already-encoded messages; never raises (a viewer must not break the recording)."""
-        for topic, schema, payload in messages:
+        for topic, _, payload in messages:
             try:
-                with self._lock:
-                    channel = self._channels.get(topic)
-                    if channel is None:
-                        channel = self._channels[topic] = self._channel(topic, schema)
-                channel.log(payload, log_time=log_ns)
+                self._channels[topic].log(payload, log_time=log_ns)
                 self._stats["published"] += 1
             except Exception:  # noqa: BLE001 - counted, shown in the run's summary
                 self._stats["errors"] += 1

@@ -7,7 +7,7 @@ height scan, depth, state, timings, log), the same that ``guidewalk-run --foxglo
 the writer thread encodes each tick once and hands the messages to the live view too.
 
 The control loop pays only for a snapshot of its fields (numpy arrays -> lists, non-finite floats ->
-null, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
+null, the perception arrays copied every ``perception_every``-th tick, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
 ``max_array_len`` items -> a size stub; each counted). JSON encoding, compression and disk I/O run on
 a background writer thread fed by a bounded queue: when it is full the tick is dropped and counted,
 so a slow disk never blocks the loop. Chunks are small (16 KiB, a quarter of a second of ticks) and
@@ -92,7 +92,7 @@ class FlightRecorder:
         self._ring: collections.deque = collections.deque(maxlen=cap)
         self._events: collections.deque = collections.deque(maxlen=256)
         self._lock = threading.Lock()
-        self._stats = dict(ticks=0, events=0, written=0, dropped=0, errors=0, write_errors=0,
+        self._stats = dict(ticks=0, events=0, written=0, dropped=0, errors=0, write_errors=0, view_errors=0,
                            unserialisable=0, truncated=0, dumps=0, dump_errors=0)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._closed = False
@@ -196,20 +196,33 @@ class FlightRecorder:
                 return
             try:
                 if item is not None:
-                    messages = _add(self._writer, self._channels, item)
+                    _add(self._writer, self._channels, item)
                     self._stats["written"] += 1
-                    if self.view is not None:
-                        self.view.publish(messages, item[1])
+                    self._add_view(item)
                 if time.monotonic() - last_flush >= _FLUSH_S:
                     self._file.flush()
                     last_flush = time.monotonic()
             except Exception:  # noqa: BLE001 - keep recording the next ticks
                 self._stats["write_errors"] += 1
 
+    def _add_view(self, item: tuple) -> None:
+        """The item's Foxglove topics, to the file and the live view; a failure costs only them."""
+        try:
+            messages = _view_messages(item)
+            for topic, _, payload in messages:
+                self._writer.add_message(self._channels[topic], log_time=item[1], data=payload, publish_time=item[1])
+        except Exception:  # noqa: BLE001 - the JSON record is written: keep recording
+            self._stats["view_errors"] += 1
+            return
+        if self.view is not None:
+            self.view.publish(messages, item[1])
+
     def dump(self, reason: str) -> Path | None:
         """Write the ring (last ``ring_seconds`` of ticks, recent events) to a new MCAP; None on failure.
 
         Synchronous (a few ms per second of ring at 50 Hz): call it from the fault handler or slow loop.
+        The JSON records only: a fault's dump must not spend the GIL on Foxglove encoding while the
+        loop damps (the flight file carries the Foxglove topics of the same ticks).
         """
         self.record_event("dump", reason=reason)
         with self._lock:
@@ -269,15 +282,17 @@ def _open_mcap(stream: Any) -> tuple[Writer, dict[str, int]]:
     return writer, channels
 
 
-def _add(writer: Writer, channels: dict[str, int], item: tuple) -> list:
-    """Write one tick or event and its Foxglove messages; returns those messages (for the live view)."""
-    channel, log_ns, snap, images = item
+def _add(writer: Writer, channels: dict[str, int], item: tuple) -> None:
+    """Write one tick or event's JSON record."""
+    channel, log_ns, snap, _ = item
     data = json.dumps(snap, separators=(",", ":"), allow_nan=False).encode()
     writer.add_message(channels[channel], log_time=log_ns, data=data, publish_time=log_ns)
-    messages = tick_messages(snap, log_ns, images) if channel == "tick" else event_messages(snap, log_ns)
-    for topic, _, payload in messages:
-        writer.add_message(channels[topic], log_time=log_ns, data=payload, publish_time=log_ns)
-    return messages
+
+
+def _view_messages(item: tuple) -> list:
+    """The Foxglove messages of one tick or event (``runtime.foxglove_topics``)."""
+    channel, log_ns, snap, images = item
+    return tick_messages(snap, log_ns, images) if channel == "tick" else event_messages(snap, log_ns)
 
 
 def is_finished(path: str | Path) -> bool:

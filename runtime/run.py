@@ -96,6 +96,7 @@ class Run:
         goal = parse_goal(args.goal)
         policy = load_student(args.policy, args.stand_only)
         runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
+        self.live_view = self.open_live_view()  # a port in use refuses the run before any link opens
         if args.sim:  # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
             self.teleop_session = self.open_teleop_session()
             bus, imu, extero, pose_src, parts, keys = self.open_sim(policy)
@@ -111,7 +112,6 @@ class Run:
             raise SystemExit(f"guidewalk-run: a driver did not start: {e}") from None
         args.out.mkdir(parents=True, exist_ok=True)
         recovered = recover_torn(args.out / "flight.mcap")  # a killed run's recording, before it is overwritten
-        self.live_view = self.open_live_view()
         self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz, view=self.live_view)
         if recovered is not None:
             self.event("recording_recovered", {"path": str(recovered)})
@@ -257,14 +257,14 @@ class Run:
         self.event("teleop_server", {"endpoint": self.cfg.teleop.endpoint, "signed_requests": verifier is not None})
         return server
 
-    def walk_to(self, x: float, y: float, yaw: float, budget_s: float | None, source: str) -> float:
+    def walk_to(self, x: float, y: float, yaw: float, budget_s: float | None, source: str, reason: str) -> float:
         """The one way a goal starts, from the command line or teleop: its time budget (the given one, else
         the training rule's for its distance), the goal, then WALK. Returns the budget."""
         loop = self.loop
         budget = budget_s or self.default_budget(loop, x, y)
         loop.set_goal(Goal(x, y, yaw, budget, self.clock.now()))
         self.event("goal", {"source": source, "time_budget_s": round(budget, 3)})
-        loop.request("walk", f"goal from {source}")
+        loop.request("walk", reason)
         return budget
 
     def default_budget(self, loop: ControlLoop, x: float, y: float) -> float:
@@ -342,7 +342,7 @@ class Run:
                     harness_released = True
                     self.event("harness", {"released": True})
                 if goal and not walk_requested and harness_released and now - stand_since > 1.5:
-                    self.goal_budget_s = self.walk_to(*goal, args.time_budget, "command line")
+                    self.goal_budget_s = self.walk_to(*goal, args.time_budget, "command line", "goal from command line")
                     walk_requested = True
             else:
                 stand_since = None
@@ -408,12 +408,12 @@ class Run:
         self._teleop_serving = serving
 
     def scores(self) -> tuple[dict | None, dict | None]:
-        """The exteroception and emulator reports of a --sim run (None, None on the robot)."""
-        if not self.args.sim:
-            return ({"health": self.extero.health()} if self.extero is not None else None), None
+        """The exteroception report (ground-truth scores in --sim, health alone on the robot) and the
+        emulator's; never raises, as the shutdown that follows must run."""
         from runtime.sim_scoring import emulator_report, final_extero_report
 
-        return final_extero_report(self.extero, self.gt, self.scene), emulator_report(self.link)
+        scene = (lambda: self.scene) if self.args.sim else None
+        return final_extero_report(self.extero, self.gt, scene), emulator_report(self.link)
 
     def status_line(self, loop: ControlLoop) -> str:
         st, s = loop.state, loop.stats

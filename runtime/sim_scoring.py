@@ -1,10 +1,10 @@
 """The ``--sim`` run's score against the emulator's ground truth: odometry and height-scan error, the
-emulator's pacing and the closest approach to an obstacle. The robot has no ground truth: none of this
-runs there."""
+emulator's pacing and the closest approach to an obstacle. The robot has no ground truth: there only
+the exteroception's health is reported."""
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -35,12 +35,15 @@ def extero_report(extero: Any, gt: Any, scene: Any) -> dict:
     return out
 
 
-def final_extero_report(extero: Any, gt: Any, scene: Any) -> dict | None:
-    """``extero_report``, or the error it raised: scoring must not stop the shutdown."""
+def final_extero_report(extero: Any, gt: Any, scene: Callable[[], Any] | None) -> dict | None:
+    """``extero_report`` (the scene built on demand; None: health alone, as on the robot), or the error
+    it raised: scoring must not stop the shutdown."""
     if extero is None:
         return None
     try:
-        return extero_report(extero, gt, scene)
+        if scene is None:
+            return {"health": extero.health()}
+        return extero_report(extero, gt, scene())
     except Exception as e:  # noqa: BLE001 - scoring must not stop the shutdown
         log.warning("exteroception report failed: %s", e)
         return {"error": str(e)}

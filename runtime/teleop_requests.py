@@ -19,7 +19,7 @@ class TeleopRequests:
     """The handler and status callbacks of one run's teleop server."""
 
     def __init__(self, loop: ControlLoop, halt_s: float,
-                 walk_to: Callable[[float, float, float, float | None, str], float],
+                 walk_to: Callable[[float, float, float, float | None, str, str], float],
                  on_event: Callable[[str, dict], None], on_operator_damp: Callable[[], None]):
         self.loop, self.halt_s = loop, halt_s
         self.walk_to, self.on_event, self.on_operator_damp = walk_to, on_event, on_operator_damp
@@ -42,7 +42,8 @@ class TeleopRequests:
         if req.op == "goal":
             if loop.policy is None:
                 return False, NO_POLICY
-            self.walk_to(req.x, req.y, req.yaw, req.time_budget_s, f"teleop {req.client}")
+            self.walk_to(req.x, req.y, req.yaw, req.time_budget_s, f"teleop {req.client}",
+                         f"teleop goal from {req.client}")
             return True, "goal set"
         if req.op == "cancel":
             return True, self.cancel(req.client)

@@ -131,5 +131,5 @@ class NavRewardConfig(RewardConfig):
                      "soft_position_s", "soft_position_m", "tight_position_s", "tight_position_m", "heading_s",
                      "heading_m", "at_goal_m", "timeout_reached_m"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
                 raise ValueError(f"rewards.{name} must be a finite number > 0, got {value!r}")

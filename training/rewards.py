@@ -15,6 +15,7 @@ AMP's style reward is mixed in by the algorithm (``training.amp``), not here.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
 
@@ -157,14 +158,21 @@ class RewardConfig:
             raise ValueError(f"unknown reward terms {sorted(unknown)}; known: {sorted(terms)}")
         positive = ("tracking_sigma", "tracking_ang_sigma", "reference_pose_sigma", "clearance_max",
                     "base_height_target", "contact_force_limit", "fall_height")
+        numbers = positive + ("air_time_fraction", "low_speed_fraction", "fall_upright", "moving_command",
+                              "low_speed_command", "feet_min_distance")
+        for name in numbers:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"rewards.{name} must be a finite number, got {value!r}")
         for name in positive:
-            if not (isinstance(getattr(self, name), (int, float)) and 0.0 < getattr(self, name) < float("inf")):
-                raise ValueError(f"rewards.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"rewards.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("air_time_fraction", "low_speed_fraction", "fall_upright"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"rewards.{name} must be in (0, 1], got {getattr(self, name)!r}")
         if not (self.moving_command >= 0.0 and self.low_speed_command >= 0.0 and self.feet_min_distance >= 0.0):
             raise ValueError("rewards.moving_command, low_speed_command and feet_min_distance must be >= 0")
-        if not (self.clearance_lookahead and all(0.0 <= d <= 0.5 for d in self.clearance_lookahead)):
+        if not (self.clearance_lookahead and all(isinstance(d, (int, float)) and not isinstance(d, bool)
+                                                 and 0.0 <= d <= 0.5 for d in self.clearance_lookahead)):
             raise ValueError(f"rewards.clearance_lookahead must be distances in [0, 0.5] m, "
                              f"got {self.clearance_lookahead!r}")

@@ -19,7 +19,8 @@ from mcap.reader import make_reader
 from drivers.robot import ROBOT
 from perception.height_scan import HeightScanGrid
 from runtime import foxglove_topics as ft
-from runtime.live_view import LiveView, check_port
+from runtime.arguments import check_foxglove_port
+from runtime.live_view import LiveView
 from runtime.recorder import FlightRecorder
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -58,7 +59,10 @@ def perception() -> dict:
     grid = HeightScanGrid()
     heights = np.linspace(-0.1, 0.2, grid.n_points)  # terrain heights under the scan points
     scan = grid.encode(np.array([0.86]), heights[None])[0]
-    return {"height_scan": scan.astype(np.float32), "depth": np.arange(18 * 32, dtype=np.float32).reshape(18, 32) / 100}
+    return {"height_scan": scan.astype(np.float32), "depth": (DEPTH_M - 0.2) / 2.8 - 0.5}  # the policy's normalisation
+
+
+DEPTH_M = np.linspace(0.2, 3.0, 18 * 32, dtype=np.float32).reshape(18, 32)  # what the camera saw, metres
 
 
 def check_messages(got: dict[str, object], q: np.ndarray) -> None:
@@ -83,10 +87,11 @@ def check_messages(got: dict[str, object], q: np.ndarray) -> None:
     g = got[ft.TOPIC_SCAN]
     cells = np.frombuffer(g.data, dtype=np.float32).reshape(grid.ny, grid.nx)  # rows along y
     assert g.column_count == grid.nx and g.frame_id == "base_yaw"
+    assert g.pose.position.z == pytest.approx(-0.86)  # the base_yaw frame is at the base: the grid sits on z = 0
     assert np.allclose(cells.T.ravel(), np.linspace(-0.1, 0.2, grid.n_points), atol=1e-5)
     img = got[ft.TOPIC_DEPTH]
     assert (img.width, img.height, img.encoding) == (32, 18, "32FC1")
-    assert np.allclose(np.frombuffer(img.data, dtype=np.float32).reshape(18, 32), perception()["depth"])
+    assert np.allclose(np.frombuffer(img.data, dtype=np.float32).reshape(18, 32), DEPTH_M, atol=1e-5)  # metres
     assert got[ft.TOPIC_STATE]["state"] == "WALK"
     assert got[ft.TOPIC_TIMINGS]["infer_ms"] == 1.3
     assert "fault" in got[ft.TOPIC_LOG].message
@@ -165,7 +170,7 @@ def test_perception_is_recorded_every_nth_tick_and_bad_fields_leave_their_topic_
 @pytest.mark.parametrize("port", [80, 70000, -1, True, 8765.0])
 def test_a_bad_port_is_refused(port):
     with pytest.raises(ValueError, match="foxglove port"):
-        check_port(port)
+        check_foxglove_port(port)
 
 
 def listening_addresses(port: int) -> set[str]:
@@ -198,3 +203,20 @@ def test_the_shipped_layout_shows_only_topics_the_view_publishes():
     named = set(re.findall(r'"(/(?:runtime/)?[a-z_]+)[".]', json.dumps(layout["configById"])))
     assert named and named <= set(ft.topic_table()), named - set(ft.topic_table())
     assert {ft.TOPIC_DEPTH, ft.TOPIC_SCAN, ft.TOPIC_STATE, ft.TOPIC_TIMINGS, ft.TOPIC_LOG} <= named
+
+
+def test_a_failing_foxglove_encoding_costs_only_its_topics(tmp_path, monkeypatch):
+    import runtime.recorder as recorder_module
+
+    def broken(*_a, **_k):
+        raise RuntimeError("encoder bug")
+
+    monkeypatch.setattr(recorder_module, "tick_messages", broken)
+    with FlightRecorder(tmp_path / "flight.mcap") as rec:
+        for _ in range(5):
+            rec.record_tick(**a_tick(np.array(ROBOT.default_q)))
+        rec.record_event("fault", reason="x")
+    assert rec.stats["written"] == 6 and rec.stats["view_errors"] == 5 and rec.stats["write_errors"] == 0
+    with open(tmp_path / "flight.mcap", "rb") as f:
+        topics = [ch.topic for _, ch, _ in make_reader(f).iter_messages()]
+    assert topics.count("tick") == 5 and topics.count(ft.TOPIC_LOG) == 1 and ft.TOPIC_TF not in topics

@@ -380,3 +380,27 @@ def test_arms_follow_the_reference_swing_when_active_and_held_arm_teachers_are_h
     finally:
         env.close()
     assert not math.isnan(float(std.sum()))
+
+
+@pytest.mark.parametrize("bad", [dict(fall_height=True), dict(fall_height=0.0), dict(air_time_fraction="x"),
+                                 dict(low_speed_fraction=1.5), dict(clearance_lookahead=(0.0, 0.9)),
+                                 dict(clearance_lookahead=()), dict(tracking_ang_sigma=float("nan")),
+                                 dict(contact_force_limit=-1.0), dict(moving_command=-0.1)])
+def test_reward_parameters_and_fall_thresholds_are_validated(bad):
+    with pytest.raises(ValueError, match="rewards"):
+        RewardConfig(**bad).validate()
+
+
+def test_the_teacher_observation_table_matches_what_its_terms_read():
+    from training.env import ObsTerm, teacher_obs_terms
+
+    e = KuavoLocoEnv(EnvConfig(num_envs=3, episode_s=1.0, terrain=TerrainConfig(levels=1), nthread=1))
+    try:
+        terms = teacher_obs_terms(e.scan_grid)
+        assert [t.value(e).shape for t in terms] == [(3, t.dim) for t in terms]
+        assert sum(t.dim for t in terms) == e.obs_dim == e.get_observations()["policy"].shape[1]
+        wrong = ObsTerm("command", 3, np.arange(3), np.ones(3), lambda env: env.commands)
+        with pytest.raises(ValueError, match="'command' read shape"):
+            wrong.value(e)
+    finally:
+        e.close()
