@@ -24,26 +24,29 @@ from training.env import ARMS, CommandConfig, EnvConfig, KuavoLocoEnv
 from training.rewards import RewardConfig
 from training.terrain import TerrainConfig
 
+# The recipe: every setting the cpu teacher needed, each answering a measured failure (the terrain shares,
+# straight commands, pyramids, the progress curriculum, heading hold, hills, arms, the gain curriculum
+# counted on flat tiles): docs/training_recipe.md. The presets differ only in scale.
+RECIPE = dict(amp=True, residual_reference=True, rewards=RewardConfig(tracking_sigma=0.1),
+              type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
+              commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress",
+              arms_active=True, gain_blend_terrain="flat", gain_blend_window=64)
+
 PRESETS: dict[str, dict] = {
     "smoke": {
         "env": dict(num_envs=16, episode_s=2.0, terrain=TerrainConfig(levels=2), amp=True, residual_reference=True),
         "dr_variants": 2, "steps": 8, "hidden": [64, 64], "epochs": 1, "minibatches": 2, "iterations": 2,
     },
     "cpu": {
-        # the terrain shares, straight commands, pyramids, the progress curriculum, heading hold and hills each
-        # answer a measured failure: docs/training_recipe.md, the cpu teacher preset
         "env": dict(num_envs=512, episode_s=20.0, terrain=TerrainConfig(levels=5, pyramid_stairs=True, hills=True),
-                    amp=True, residual_reference=True,
-                    rewards=RewardConfig(tracking_sigma=0.1), type_weights=(1.0, 2.0, 2.0, 1.0, 1.5, 1.5),
-                    commands=CommandConfig(straight_fraction=0.4, heading_gain=0.5), level_rule="progress",
-                    arms_active=True, gain_blend_terrain="flat", gain_blend_window=64),
+                    **RECIPE),
         # KL target doubled: at std ~0.2 over 26 actions the paper's 0.01 held the adaptive learning
         # rate at its 1e-5 floor for most of the first 480 iterations
         "desired_kl": 0.02, "dr_variants": 16, "steps": 24, "hidden": [256, 128, 128], "epochs": 4, "minibatches": 4, "iterations": 3000,
     },
-    "paper": {
-        "env": dict(num_envs=2048, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True, hills=True), amp=True,
-                    residual_reference=True),
+    "paper": {  # the paper's scale (its 4096 environments, 10 levels, network and PPO epochs) on the same recipe
+        "env": dict(num_envs=4096, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True, hills=True),
+                    **RECIPE),
         "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
     },
 }

@@ -34,3 +34,13 @@ def test_the_cpu_preset_builds_the_committed_teachers_config():
     train["algorithm"]["amp_cfg"].pop("data_path")
     assert differences(committed["env"], env, "env") == []
     assert differences(committed["train"], train, "train") == []
+
+
+def test_the_paper_preset_is_the_same_recipe_at_the_papers_scale():
+    from training.teacher import RECIPE
+
+    cpu, paper = asdict(env_config("cpu")), asdict(env_config("paper"))
+    assert all(cpu[k] == paper[k] for k in RECIPE), [k for k in RECIPE if cpu[k] != paper[k]]
+    assert paper["num_envs"] == 4096 and paper["terrain"]["levels"] == 10
+    scale = {"num_envs", "terrain", "dr"}
+    assert {k for k in cpu if cpu[k] != paper[k]} <= scale
