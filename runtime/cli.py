@@ -15,12 +15,6 @@ from runtime.arguments import DEFAULT_POLICY, checked_config, parse_args, servic
 
 __all__ = ["DEFAULT_POLICY", "main"]
 
-# a thread that wants the GIL waits up to the switch interval for a busy holder: 5 ms by default, a
-# quarter of a tick; 1 ms bounds what the teleop, recorder and subscriber threads cost the control
-# thread and what an e-stop waits behind them
-GIL_SWITCH_INTERVAL_S = 0.001
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -32,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_service:
         print(service_unit(args, cfg))
         return 0
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    sys.setswitchinterval(cfg.gil_switch_interval_ms / 1e3)  # RuntimeConfig.gil_switch_interval_ms: why
     from runtime.run import Run
 
     try:

@@ -102,6 +102,10 @@ class RuntimeConfig:
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
     can_rate_hz: float = 250.0  # CAN command/feedback cycle (Leju's SDK runs 250 Hz; see bench/can_bus.py)
     cpu_affinity: list[int] | None = None
+    # a thread that wants the GIL waits up to this for a busy holder (CPython's default is 5 ms, a
+    # quarter of a tick): it bounds what the teleop, recorder and subscriber threads cost the control
+    # thread and what an e-stop waits behind them (docs/realtime.md)
+    gil_switch_interval_ms: float = 1.0
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     watchdogs: WatchdogConfig = field(default_factory=WatchdogConfig)
     teleop: TeleopConfig = field(default_factory=TeleopConfig)
@@ -140,6 +144,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "default_time_budget_s": (1.0, 600.0), "extra_time_budget_s": (0.0, 120.0), "budget_grace_s": (0.0, 60.0),
     "halt_speed_m_s": (0.01, 1.0), "halt_turn_rad_s": (0.01, 1.0), "halt_window_s": (0.1, 2.0), "halt_s": (0.0, 10.0),
     "torch_threads": (1, 64), "rt_priority": (1, 99), "can_rate_hz": (10.0, 1000.0), "cpu_affinity[]": (0, 1023),
+    "gil_switch_interval_ms": (0.05, 5.0),
     "safety.max_tilt_rad": (0.1, 1.5), "safety.min_base_height_m": (0.1, 1.2),
     "safety.max_target_rate_rad_s": (0.5, 30.0), "safety.joint_limit_margin_rad": (0.0, 0.2),
     "safety.damping_kd_scale": (0.5, 5.0), "safety.overruns_to_damp": (1, 50), "safety.overrun_ms": (1.0, 100.0),
