@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from drivers.robot import ROBOT, RobotDescription
 
+from perception.depth import DepthTransform
+
 if TYPE_CHECKING:
     from drivers.can.bus_manager import CanChannelConfig
 
@@ -151,7 +153,8 @@ def open_leju(cfg) -> tuple:
     return LejuJointBus(cfg, endpoints=endpoints), LejuImu(cfg, endpoints=endpoints)
 
 
-def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[str, dict], None]) -> RobotIO:
+def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[str, dict], None],
+                  depth_transform: DepthTransform | None = None) -> RobotIO:
     """Open every driver the config names (nothing started yet); raise SystemExit with the reason."""
     from drivers.can.bus_manager import CanBusConfig, CanJointBus
     from drivers.joint_bus import CompositeJointBus
@@ -191,14 +194,13 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
         from drivers.zenoh_bus import ZenohImu
 
         imu = ZenohImu(session, keys)
-    from perception.depth import DepthTransform
-
+    transform = depth_transform or DepthTransform()  # the policy contract's, when a policy is armed
     if cfg.depth == "orbbec":
         from drivers.depth_source import DepthSourceUnavailable
         from drivers.orbbec import OrbbecDepthSource
 
         try:
-            depth = OrbbecDepthSource(DepthTransform())
+            depth = OrbbecDepthSource(transform)
         except DepthSourceUnavailable as e:
             for close in closers:
                 close()
@@ -206,7 +208,7 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
     else:
         from drivers.depth_source import ZenohDepthSource
 
-        depth = ZenohDepthSource(session, keys, DepthTransform())
+        depth = ZenohDepthSource(session, keys, transform)
     if cfg.perception == "inline":
         from runtime.exteroception import LidarExteroception
 

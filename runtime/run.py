@@ -101,7 +101,7 @@ class Run:
             self.teleop_session = self.open_teleop_session()
             bus, imu, extero, pose_src, parts, keys = self.open_sim(policy)
         else:  # the robot's drivers are refused (an undrivable joint, say) before any port is opened
-            bus, imu, extero, pose_src, parts, keys = self.open_robot()
+            bus, imu, extero, pose_src, parts, keys = self.open_robot(policy)
             self.teleop_session = self.open_teleop_session()
         freeze_startup_heap()
         try:
@@ -222,11 +222,13 @@ class Run:
 
         return build_sim_scene(self.args.scene, self.args.seed, self.scene_params)
 
-    def open_robot(self):
-        """The robot's drivers from the config's ``io`` section (no emulator, no ground truth)."""
+    def open_robot(self, policy):
+        """The robot's drivers from the config's ``io`` section (no emulator, no ground truth); depth
+        normalised as the armed policy's contract defines it."""
         from runtime.robot_io import open_robot_io
 
-        io = open_robot_io(self.cfg.io, self.cfg.can_rate_hz, self.event)
+        depth = policy.contract.depth if policy is not None else None
+        io = open_robot_io(self.cfg.io, self.cfg.can_rate_hz, self.event, depth)
         self.link = self.gt = self.perception = None
         self.closers = io.closers
         return io.bus, io.imu, io.extero, io.extero, io.parts, io.keys

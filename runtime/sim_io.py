@@ -106,7 +106,9 @@ def open_sim_io(args: argparse.Namespace, cfg: RuntimeConfig, clock, scene: Call
         from drivers.depth_source import ZenohDepthSource
         from perception.depth import DepthTransform
 
-        extero.depth_source = ZenohDepthSource(link.session, link.keys, DepthTransform())
+        # the policy's own depth definition (its contract), so the runtime feeds what it was trained on
+        transform = policy.contract.depth if policy is not None else DepthTransform()
+        extero.depth_source = ZenohDepthSource(link.session, link.keys, transform)
         parts.append(extero)
     pose_src = extero if extero is not None and extero.provides_pose else gt
     closers = [link.close] + ([perception.close] if perception is not None else [])
