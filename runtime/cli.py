@@ -11,9 +11,8 @@ import asyncio
 import logging
 import sys
 
-from runtime.arguments import DEFAULT_POLICY, checked_config, parse_args, service_unit
+from runtime.arguments import checked_config, parse_args, service_unit
 
-__all__ = ["DEFAULT_POLICY", "main"]
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)

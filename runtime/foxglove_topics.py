@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from foxglove import messages as fg
 
-from drivers.kinematics import rpy_matrix
+from drivers.kinematics import quat_gravity_yaw
 from drivers.robot import ROBOT, RobotDescription
 from perception.depth import DepthTransform
 from perception.height_scan import HeightScanGrid
@@ -91,20 +91,6 @@ def _quat(w: float, x: float, y: float, z: float) -> fg.Quaternion:
     return fg.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
 
 
-def _matrix_quat(r: np.ndarray) -> tuple[float, float, float, float]:
-    """wxyz of a rotation matrix (Shepperd's method, stable for every angle)."""
-    t = np.trace(r)
-    if t > 0:
-        s = 2.0 * math.sqrt(1.0 + t)
-        return 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    i = int(np.argmax(np.diag(r)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * math.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
-    v = [0.0, 0.0, 0.0]
-    v[i], v[j], v[k] = 0.25 * s, (r[j, i] + r[i, j]) / s, (r[k, i] + r[i, k]) / s
-    return (r[k, j] - r[j, k]) / s, v[0], v[1], v[2]
-
-
 @dataclass(frozen=True)
 class _JointFrames:
     """The description's joint tree as arrays: the per-tick transforms are one vectorised step."""
@@ -118,9 +104,12 @@ class _JointFrames:
 
 @lru_cache(maxsize=4)
 def _joint_frames(robot: RobotDescription) -> _JointFrames:
+    from scipy.spatial.transform import Rotation
+
     fixed = []
     for frame, mount in ((CAMERA_FRAME, robot.depth_camera), (LIDAR_FRAME, robot.lidar_mount)):
-        fixed.append((mount.link, frame, tuple(mount.pos), _matrix_quat(rpy_matrix(mount.rpy))))
+        x, y, z, w = Rotation.from_euler("xyz", mount.rpy).as_quat()  # URDF rpy: extrinsic x, y, z
+        fixed.append((mount.link, frame, tuple(mount.pos), (w, x, y, z)))
     return _JointFrames(tuple(j.parent for j in robot.joints), tuple(j.child for j in robot.joints),
                         np.array([j.origin for j in robot.joints], dtype=float),
                         np.array([j.axis_vector for j in robot.joints], dtype=float), tuple(fixed))
@@ -206,7 +195,7 @@ def tick_messages(tick: dict, log_ns: int, perception: dict | None = None,
     transforms = []
     if base is not None:
         transforms.append(_transform(ts, WORLD, BASE, base[:3], base[3:]))
-        yaw = math.atan2(2 * (base[3] * base[6] + base[4] * base[5]), 1 - 2 * (base[5] ** 2 + base[6] ** 2))
+        _, yaw = quat_gravity_yaw(base[3:])
         transforms.append(_transform(ts, WORLD, BASE_YAW, base[:3], _yaw_quat(yaw)))
     if q is not None:
         transforms += [_transform(ts, p, c, t, r) for p, c, t, r in joint_transforms(q, robot)]

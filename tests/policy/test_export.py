@@ -113,7 +113,7 @@ def test_trained_gains_travel_with_the_policy_within_the_robot_range(tmp_path):
 
 def test_the_shipped_student_passes_the_contract_check():
     """The runtime's default policy loads through the contract check and is what its provenance says."""
-    from runtime.cli import DEFAULT_POLICY
+    from runtime.arguments import DEFAULT_POLICY
 
     pol = load_policy(DEFAULT_POLICY)
     c = pol.contract
