@@ -61,13 +61,16 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="3 s and 200 inference calls: the code path in seconds")
     p.add_argument("--bus", choices=("zenoh", "can", "leju", "all"), default="zenoh",
                    help="the joint bus of the runs (all: one run per bus)")
-    p.add_argument("--rig", choices=("robot", "desktop"), default="robot",
-                   help="desktop: the shared-desktop watchdog slack (the CAN motors' 100 ms timeout trips on 2 busy cores)")
+    p.add_argument("--rig", choices=("robot", "desktop"), default=None,
+                   help="desktop: the shared-desktop watchdog slack (the CAN motors' 100 ms timeout trips on 2 busy cores); "
+                        "default robot, or desktop with --quick (a code-path check on whatever box runs it)")
     p.add_argument("--hog", type=int, default=None, metavar="CPU",
                    help="run a busy process pinned to this CPU during the run (other work on the robot computer)")
     args = p.parse_args()
     if args.quick:
         args.seconds = 3.0
+    if args.rig is None:
+        args.rig = "desktop" if args.quick else "robot"
     buses = ("zenoh", "can", "leju") if args.bus == "all" else (args.bus,)
     if args.bus == "all" and args.odometry == "lidar":
         sys.exit("--bus all runs ground-truth odometry (one run per bus)")
@@ -90,11 +93,13 @@ def main() -> None:
             if hog is not None:
                 hog.kill()
                 hog.wait()
-        if proc.returncode != 0:
+        if not (out / "summary.json").exists():
             sys.exit(f"guidewalk-run failed: {proc.stderr[-2000:]}")
         s = json.loads((out / "summary.json").read_text())
         late, s2c = s["lateness_ms"], s["sensor_to_command_ms"]
         label = f"[perception {mode}] " if mode is not None else (f"[{bus} bus] " if len(buses) > 1 else "")
+        if s["faults"]:  # a fault is a result here (late ticks that damped, stale inputs): shown, not hidden
+            print(f"{label}the run ended in a fault: {s['stop_reason']}")
         print(f"{label}ticks {s['ticks']} over {args.seconds:g} s, overruns {s['overruns']}  (goal: 0)")
         print(f"{label}tick lateness ms: p50 {late['p50']:.3f}  p99 {late['p99']:.3f}  max {late['max']:.3f}  (goal: p99 < 1 ms)")
         print(f"{label}sensor-to-command ms: p50 {s2c['p50']:.2f}  p99 {s2c['p99']:.2f}")
@@ -103,7 +108,7 @@ def main() -> None:
               f"real-time settings {s.get('realtime')}" + (f"; CPU hog on CPU {args.hog}" if args.hog is not None else ""))
         results[mode or (bus if len(buses) > 1 else "default")] = {"ticks": s["ticks"], "overruns": s["overruns"], "lateness_ms": late,
                                       "sensor_to_command_ms": s2c, "send_ms": send, "realtime": s.get("realtime"),
-                                      "hog_cpu": args.hog,
+                                      "hog_cpu": args.hog, "faults": s["faults"],
                                       "jitter_png": str(out / "jitter.png")}
     if len(buses) > 1:
         print("sensor-to-command p99 ms by bus: " + ", ".join(

@@ -101,6 +101,9 @@ class RuntimeConfig:
     torch_threads: int = 1
     rt_priority: int | None = None  # SCHED_FIFO priority for the control thread (robot: e.g. 80)
     can_rate_hz: float = 250.0  # CAN command/feedback cycle (Leju's SDK runs 250 Hz; see bench/can_bus.py)
+    # consecutive cycles without a reply before a motor (or, all of them silent, the bus) is a fault that
+    # damps: 12 ms at 250 Hz on the robot, where a healthy bus never drops three replies in a row
+    can_max_missed: int = 3
     cpu_affinity: list[int] | None = None
     # a thread that wants the GIL waits up to this for a busy holder (CPython's default is 5 ms, a
     # quarter of a tick): it bounds what the teleop, recorder and subscriber threads cost the control
@@ -143,7 +146,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "goal_tolerance_m": (0.1, 2.0), "goal_heading_tolerance_rad": (0.05, math.pi),
     "default_time_budget_s": (1.0, 600.0), "extra_time_budget_s": (0.0, 120.0), "budget_grace_s": (0.0, 60.0),
     "halt_speed_m_s": (0.01, 1.0), "halt_turn_rad_s": (0.01, 1.0), "halt_window_s": (0.1, 2.0), "halt_s": (0.0, 10.0),
-    "torch_threads": (1, 64), "rt_priority": (1, 99), "can_rate_hz": (10.0, 1000.0), "cpu_affinity[]": (0, 1023),
+    "torch_threads": (1, 64), "rt_priority": (1, 99), "can_rate_hz": (10.0, 1000.0), "can_max_missed": (2, 250), "cpu_affinity[]": (0, 1023),
     "gil_switch_interval_ms": (0.05, 5.0),
     "safety.max_tilt_rad": (0.1, 1.5), "safety.min_base_height_m": (0.1, 1.2),
     "safety.max_target_rate_rad_s": (0.5, 30.0), "safety.joint_limit_margin_rad": (0.0, 0.2),
@@ -295,10 +298,13 @@ def teleop_tls(t: TeleopConfig):
 # 50-200 ms now and then (clean-clone CI runs saw 160-195 ms); the robot's defaults (stale joints after
 # 50 ms, motors that damp after 100 ms without a command) then fire although nothing is wrong. The slack
 # keeps the order of the robot's safety chain (the runtime notices a stale input before the motors give
-# up on it), with six times the room.
+# up on it), with six times the room. On a VM with CPU steal a third of the ticks ran late (93 of 336,
+# ten in a row), so the overruns that damp are half a second of them, and the emulated CAN motors went
+# unheard for 28 cycles (112 ms at 250 Hz), so the bus may be silent as long as a joint state may be stale.
 DESKTOP_RIG: dict[str, Any] = {
     "watchdogs": {k: {"max_age_ms": 300.0, "action": "damp"} for k in ("joint_state", "imu")},
-    "safety": {"overrun_ms": 20.0, "overruns_to_damp": 10},  # a tick late by a whole period, ten in a row
+    "safety": {"overrun_ms": 20.0, "overruns_to_damp": 25},  # a tick late by a whole period, 25 in a row
+    "can_max_missed": 75,  # 300 ms at the default 250 Hz
 }
 DESKTOP_RIG_MOTOR_TIMEOUT_MS = 600.0  # the emulated motors' command timeout (robot: 100 ms)
 

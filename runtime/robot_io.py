@@ -153,7 +153,7 @@ def open_leju(cfg) -> tuple:
     return LejuJointBus(cfg, endpoints=endpoints), LejuImu(cfg, endpoints=endpoints)
 
 
-def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[str, dict], None],
+def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, can_max_missed: int, on_event: Callable[[str, dict], None],
                   depth_transform: DepthTransform | None = None) -> RobotIO:
     """Open every driver the config names (nothing started yet); raise SystemExit with the reason."""
     from drivers.can.bus_manager import CanBusConfig, CanJointBus
@@ -176,7 +176,7 @@ def open_robot_io(cfg: RobotIOConfig, can_rate_hz: float, on_event: Callable[[st
         on_event("joint_bus", {"leju": list(bus.joint_indices), "dds_domain": cfg.leju.domain_id})
     else:
         channels = tuple(_can_channel(ch) for ch in cfg.can_channels)
-        can_bus = CanJointBus(CanBusConfig(channels=channels, rate_hz=can_rate_hz))
+        can_bus = CanJointBus(CanBusConfig(channels=channels, rate_hz=can_rate_hz, max_missed=can_max_missed))
         buses = [can_bus]
         if cfg.ethercat == "zenoh":
             from drivers.zenoh_bus import ZenohJointBus

@@ -228,7 +228,7 @@ class Run:
         from runtime.robot_io import open_robot_io
 
         depth = policy.contract.depth if policy is not None else None
-        io = open_robot_io(self.cfg.io, self.cfg.can_rate_hz, self.event, depth)
+        io = open_robot_io(self.cfg.io, self.cfg.can_rate_hz, self.cfg.can_max_missed, self.event, depth)
         self.link = self.gt = self.perception = None
         self.closers = io.closers
         return io.bus, io.imu, io.extero, io.extero, io.parts, io.keys

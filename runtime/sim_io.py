@@ -49,7 +49,7 @@ def sim_joint_bus(args: argparse.Namespace, cfg: RuntimeConfig, link, dds_domain
     if port is None:
         raise SystemExit("guidewalk-run: the emulator serves no CAN motors (start it with --can-port)")
     can_bus = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
-                                       rate_hz=cfg.can_rate_hz))
+                                       rate_hz=cfg.can_rate_hz, max_missed=cfg.can_max_missed))
     ethercat = ZenohJointBus(link.session, link.keys, joint_indices=ROBOT.joints_on("ethercat"))
     on_event("joint_bus", {"can": list(can_bus.joint_indices), "ethercat_via_zenoh": list(ethercat.joint_indices)})
     return CompositeJointBus([ethercat, can_bus]), None

@@ -1,6 +1,7 @@
 """Shared fixtures: real emulators on free loopback ports, real zenoh sessions."""
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterator
@@ -110,11 +111,10 @@ class Hil:
     the emulated Leju hardware node on DDS)."""
 
     def __init__(self, prefix: str, bus: str = "zenoh", rig: SimRig = SimRig()):
-        from drivers.joint_bus import CompositeJointBus
-        from drivers.robot import ROBOT
-        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu, ZenohJointBus
+        from drivers.zenoh_bus import ZenohGroundTruthPose, ZenohImu
         from runtime.config import config_from_dict
         from runtime.control import ControlLoop, freeze_startup_heap
+        from runtime.sim_io import sim_joint_bus
         from runtime.sim_link import start_emulator
 
         self.cfg = config_from_dict(rig.config, "the HIL rig")
@@ -127,22 +127,11 @@ class Hil:
         self.link = start_emulator("flat", 0, 2.0, prefix, extra_args=extra)
         keys = self.link.keys
         self.imu = None
-        if bus == "leju":
-            from drivers.leju.bus import LejuBusConfig
-            from drivers.leju.domain import DdsConfig
-            from runtime.robot_io import open_leju
-
-            self.bus, self.imu = open_leju(LejuBusConfig(DdsConfig(self.dds_domain)))
-        elif bus == "can":
-            from drivers.can.bus_manager import CanBusConfig, CanChannelConfig, CanJointBus
-
-            port = self.link.control("status")["can_port"]
-            self.can = CanJointBus(CanBusConfig(channels=(CanChannelConfig.socketcand("127.0.0.1", port),),
-                                                rate_hz=self.cfg.can_rate_hz))
-            ethercat = ZenohJointBus(self.link.session, keys, joint_indices=ROBOT.joints_on("ethercat"))
-            self.bus = CompositeJointBus([ethercat, self.can])
-        else:
-            self.bus = ZenohJointBus(self.link.session, keys)
+        # the bus exactly as ``guidewalk-run --sim --bus ...`` opens it
+        self.bus, self.imu = sim_joint_bus(argparse.Namespace(bus=bus), self.cfg, self.link,
+                                           getattr(self, "dds_domain", None), lambda kind, data: None)
+        if bus == "can":
+            self.can = self.bus.buses[-1]
         self.imu = self.imu or ZenohImu(self.link.session, keys)
         self.gt = ZenohGroundTruthPose(self.link.session, keys)
         freeze_startup_heap()  # as guidewalk-run does: pytest's own heap must not stall the loop and CAN threads

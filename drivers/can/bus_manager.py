@@ -193,7 +193,7 @@ class _Channel:
         self.cycle = 0  # number of the cycle in progress
         self.period_ns = int(1e9 / bus_cfg.rate_hz)
         self.bus_error = ""
-        self.silent_cycle = False
+        self.silent_cycles = 0  # consecutive cycles in which no motor answered
         self.lock = threading.Lock()  # guards everything above against health()/latest() readers
         self.state_ns = (0, 0)  # (newest reply, cycle end) monotonic ns
         self.started = threading.Event()  # every motor through its first bring-up (up or failed)
@@ -260,7 +260,7 @@ class _Channel:
                     link.missed += 1
                     self.counters["lost"] += 1
                     self._bringup_missed(link, now_ns)
-            self.silent_cycle = all(lk.missed > 0 for lk in self.links.values())
+            self.silent_cycles = self.silent_cycles + 1 if all(lk.missed > 0 for lk in self.links.values()) else 0
             self.state_ns = (self.state_ns[0], time.monotonic_ns())
         if all(lk.phase in (Phase.ACTIVE, Phase.FAILED) for lk in self.links.values()):
             self.started.set()
@@ -516,8 +516,10 @@ class CanJointBus:
                     reasons.append(f"{name}: bus-off")
                 if ch.bus_error:
                     reasons.append(f"{name}: {ch.bus_error}")
-                if ch.silent_cycle and self._running:
-                    reasons.append(f"{name}: no motor answered the last cycle")
+                # as for one motor (max_missed): a loaded host stalls a cycle's replies past their window now
+                # and then, and a single silent cycle (2 ms) is no proof that the bus is gone
+                if ch.silent_cycles >= self.config.max_missed and self._running:
+                    reasons.append(f"{name}: no motor answered the last {ch.silent_cycles} cycles")
                 for mid, lk in ch.links.items():
                     what = self._motor_problem(lk)
                     if what:

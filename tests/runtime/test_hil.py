@@ -34,26 +34,26 @@ def test_guidewalk_run_sim_writes_the_run_folder(tmp_path, sim_rig):
     assert topics.count("event") >= 3
 
 
-def test_bad_config_is_rejected(tmp_path):
+def test_bad_config_is_rejected(tmp_path, capsys):
+    """Refused before anything opens, exit status 2 naming the problem: the process once, then the same
+    ``main`` in-process for the rest (each subprocess costs a few seconds of imports)."""
+    from runtime.cli import main
+
     bad = tmp_path / "cfg.json"
     bad.write_text(json.dumps({"rate_hz": 50, "safety": {"max_tilt": 0.5}}))
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--config", str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "unknown keys ['max_tilt']" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--goal", "1,nan,0"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "finite" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--stand-only", "--goal", "1,0,0"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "--stand-only excludes" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--rig", "desktop"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "--rig desktop is for --sim" in proc.stderr
+    cases = [(["--sim", "--goal", "1,nan,0"], "finite"),
+             (["--sim", "--stand-only", "--goal", "1,0,0"], "--stand-only excludes"),
+             (["--rig", "desktop"], "--rig desktop is for --sim")]
     for params, why in (('{"ofset": 0.2}', "has no parameter(s) ['ofset']"), ("[0.2]", "must be a JSON object"),
                         ('{"offset": "left"}', "must be finite numbers"), ('{"offset": 2.0}', "must cross the line")):
-        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--scene", "detour", "--scene-params", params],
-                              capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 2 and why in proc.stderr, (params, proc.stderr[-500:])
+        cases.append((["--sim", "--scene", "detour", "--scene-params", params], why))
+    for argv, why in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert why in err, (argv, err[-500:])
 
 
 def _runtime_output(run: subprocess.Popen, out) -> str:
@@ -167,10 +167,12 @@ def test_lidar_and_depth_feed_the_runtime_end_to_end(tmp_path, perception, sim_r
     assert ext["health"]["depth"]["counters"]["decoded"] > 20  # 30 Hz depth over zenoh: ~240 quiet, 38 loaded
 
 
-def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path, sim_rig):
+def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path):
     """WALK with an exported policy (a zero-action fixture: it holds the default pose at the hold gains the
     contract carries): observations from the ground-truth pose, scene heights and the emulated depth camera,
-    inference every tick, then STAND once the goal's time budget (plus grace) is spent."""
+    inference every tick, then STAND once the goal's time budget (plus grace) is spent. In lockstep: what
+    is checked is what the policy saw and when, which a loaded box must not blur (on a VM with CPU steal
+    the wall-clock run fell a third of its ticks behind)."""
     from drivers.robot import ROBOT
     from policy.contract import DEFAULT_CONTRACT
     from policy.export import export_policy
@@ -184,8 +186,8 @@ def test_walk_path_runs_the_policy_and_stands_when_the_budget_runs_out(tmp_path,
     contract = DEFAULT_CONTRACT.with_gains(ROBOT.hold_kp, ROBOT.hold_kd)
     policy = export_policy(net, tmp_path / "zero.pt", contract, provenance={"what": "zero-action test fixture"})
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", *sim_rig.runtime_args, "--scene", "flat", "--policy", str(policy),
-                           "--goal", "5,0,0", "--time-budget", "2", "--duration", "12", "--out", str(out), "--no-status",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", "--scene", "flat", "--policy", str(policy),
+                           "--goal", "5,0,0", "--time-budget", "2", "--duration", "9", "--out", str(out), "--no-status",
                            "--foxglove", "0"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]

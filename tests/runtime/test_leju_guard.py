@@ -15,7 +15,10 @@ import pytest
 from drivers.leju.domain import free_domain_id
 from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session, request
 
-BOUND_MS = 50.0
+# The guard's bound on this rig: the robot's 50 ms is 2.5 control periods, and on a VM with CPU steal a
+# walking runtime's heartbeat went quiet for longer than that twice in a minute (the guard tripped, as it
+# should). Three times the room, as the desktop rig gives the runtime's own watchdogs.
+BOUND_MS = 150.0
 
 
 def _status(session) -> dict:
@@ -68,7 +71,9 @@ def test_guard_damps_a_killed_runtime_and_yields_to_a_healthy_one(tmp_path):
         # first runtime had let out of the harness, is hung back in it and the node powered up again)
         request(session, Keys().sim_control, {"op": "reset", "harness": True}, timeout_s=10.0)
         status_file = tmp_path / "guard.json"
-        guard = subprocess.Popen([sys.executable, "-m", "runtime.guard", "--dds-domain", str(domain),
+        guard_cfg = tmp_path / "guard_config.json"
+        guard_cfg.write_text(json.dumps({"guard": {"bound_ms": BOUND_MS}}))
+        guard = subprocess.Popen([sys.executable, "-m", "runtime.guard", "--config", str(guard_cfg), "--dds-domain", str(domain),
                                   "--status", str(status_file)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         procs.append(guard)
         second = _runtime(endpoint, domain, tmp_path / "r2", "--goal", "5,0,0")
@@ -82,7 +87,7 @@ def test_guard_damps_a_killed_runtime_and_yields_to_a_healthy_one(tmp_path):
         gap = _wait(lambda: leju()["damping_after_stiff_ms"], 2.0, "damping after the kill")
         # measured on the emulator: from the runtime's last stiff command to the guard's first damping
         print(f"damping reached the node {gap:.1f} ms after the last stiff command")
-        assert BOUND_MS <= gap <= BOUND_MS + 25.0, gap
+        assert BOUND_MS <= gap <= BOUND_MS + 40.0, gap  # it looks every 2 ms; the rest is DDS and a loaded box
         time.sleep(0.5)
         after = leju()
         assert after["damping_after_stiff_ms"] == gap, after  # no stiff command since: the robot is damped

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from drivers import wire
-from drivers.zenoh_link import Keys, free_port, loopback_endpoint, open_session
+from drivers.zenoh_link import free_port, loopback_endpoint, open_session
 from runtime.roles import role_key
 from runtime import teleop_cli
 from runtime.clock import ClockStopped, SimClock
@@ -166,14 +166,14 @@ def test_teleop_cancel_halts_a_walk_in_progress(tmp_path):
     _halts(json.loads((out / "events.json").read_text()), "cancel from", fell=s["fell"])
 
 
-def test_lockstep_refuses_the_wall_clock_parts():
+def test_lockstep_refuses_the_wall_clock_parts(capsys):
+    from runtime.cli import main  # in-process: refused before anything opens (the process: test_hil)
+
     for extra in (["--bus", "can"], ["--odometry", "lidar"]):
-        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--sim", "--rig", "lockstep", *extra],
-                              capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 2 and "--rig lockstep runs the zenoh bus and ground-truth odometry only" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--rig", "lockstep"], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 2 and "--rig lockstep is for --sim" in proc.stderr
+        assert main(["--sim", "--rig", "lockstep", *extra]) == 2
+        assert "--rig lockstep runs the zenoh bus and ground-truth odometry only" in capsys.readouterr().err
+    assert main(["--rig", "lockstep"]) == 2
+    assert "--rig lockstep is for --sim" in capsys.readouterr().err
 
 
 def test_a_dead_lockstep_emulator_stops_the_run_damped_with_the_reason(tmp_path, wait_for):

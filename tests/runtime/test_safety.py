@@ -94,6 +94,7 @@ UNSAFE = [  # each of these used to be accepted, or ended in a traceback
     ({"safety": {"overruns_to_damp": 10**12}}, r"safety.overruns_to_damp = 1000000000000 is outside \[1, 50\]"),
     ({"safety": {"max_target_rate_rad_s": float("inf")}}, r"safety.max_target_rate_rad_s must be finite"),
     ({"can_rate_hz": -250}, r"can_rate_hz = -250 is outside"),
+    ({"can_max_missed": 1}, r"can_max_missed = 1 is outside \[2, 250\]"),
     ({"safety": {"min_base_height_m": -100}}, r"safety.min_base_height_m = -100 is outside"),
     ({"goal_tolerance_m": -1}, r"goal_tolerance_m = -1 is outside"),
     ({"rt_priority": 1000}, r"rt_priority = 1000 is outside \[1, 99\]"),
@@ -129,10 +130,12 @@ def test_every_numeric_config_field_has_a_range():
     assert set(numeric_paths()) == set(RANGES), set(numeric_paths()) ^ set(RANGES)
 
 
-def test_a_bad_config_exits_2_naming_the_key_before_anything_opens(tmp_path):
+def test_a_bad_config_exits_2_naming_the_key_before_anything_opens(tmp_path, capsys):
     import socket
     import subprocess
     import sys
+
+    from runtime.cli import main
 
     from drivers.zenoh_link import free_port
 
@@ -141,10 +144,15 @@ def test_a_bad_config_exits_2_naming_the_key_before_anything_opens(tmp_path):
                      ({"teleop": {"endpoint": f"tcp/127.0.0.1:{port}"}, "torch_threads": -4}, "torch_threads")):
         p = tmp_path / "c.json"
         p.write_text(json.dumps(bad))
-        proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--config", str(p), "--out", str(tmp_path / "r")],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        _, err = proc.communicate(timeout=60)
-        assert proc.returncode == 2 and key in err and "Traceback" not in err, (proc.returncode, err)
+        argv = ["--config", str(p), "--out", str(tmp_path / "r")]
+        if "torch_threads" in bad:  # the process once; main in-process for the rest (imports cost seconds)
+            proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", *argv], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            _, err = proc.communicate(timeout=60)
+            code = proc.returncode
+        else:
+            code, err = main(argv), capsys.readouterr().err
+        assert code == 2 and key in err and "Traceback" not in err, (code, err)
         with socket.socket() as s:  # the teleop port was never opened
             s.bind(("127.0.0.1", port))
     assert not (tmp_path / "r").exists()
@@ -173,7 +181,9 @@ def test_desktop_rig_loosens_timing_and_keeps_the_rest(tmp_path):
     rig = with_desktop_rig(base)
     assert rig.watchdogs.joint_state.max_age_ms == rig.watchdogs.imu.max_age_ms == 300.0
     assert rig.watchdogs.joint_state.action == "damp" and base.watchdogs.joint_state.max_age_ms == 50.0
-    assert (rig.safety.overrun_ms, rig.safety.overruns_to_damp) == (20.0, 10)
+    assert (rig.safety.overrun_ms, rig.safety.overruns_to_damp) == (20.0, 25)
+    # the CAN bus may be silent as long as a joint state may be stale (the robot: 3 cycles, 12 ms)
+    assert base.can_max_missed == 3 and rig.can_max_missed / rig.can_rate_hz * 1e3 == rig.watchdogs.joint_state.max_age_ms
     assert rig.rate_hz == 40 and rig.watchdogs.odometry.max_age_ms == 250 and rig.safety.max_tilt_rad == base.safety.max_tilt_rad
     # the safety chain's order: a stale joint state is noticed before the emulated motors give up
     assert rig.watchdogs.joint_state.max_age_ms < DESKTOP_RIG_MOTOR_TIMEOUT_MS

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import random
+import re
 import socket
 import time
 from dataclasses import dataclass
@@ -360,7 +361,7 @@ def test_silent_motor_is_detected(rig: Rig) -> None:
     assert h.counters["lost"] - lost0 >= rig.bus.config.max_missed
 
 
-def test_whole_bus_silence_and_bus_off_surface_within_one_cycle(rig: Rig) -> None:
+def test_bus_off_surfaces_within_one_cycle_and_whole_bus_silence_within_max_missed(rig: Rig) -> None:
     rig.bus.start()
     rig.bus.send(joint_command())
     rig.wait_cycles(2)
@@ -369,7 +370,9 @@ def test_whole_bus_silence_and_bus_off_surface_within_one_cycle(rig: Rig) -> Non
     wait_for(lambda: "bus-off" in rig.bus.health().reason, why=rig.bus.health)
     h = rig.bus.health()
     assert h.counters["cycles"] - c0 <= 2 and h.counters["error_frames"] >= 1
-    wait_for(lambda: "no motor answered the last cycle" in rig.bus.health().reason, why=rig.bus.health)
+    wait_for(lambda: "no motor answered the last" in rig.bus.health().reason, why=rig.bus.health)
+    silent = int(re.search(r"no motor answered the last (\d+) cycles", rig.bus.health().reason).group(1))
+    assert silent >= rig.bus.config.max_missed  # one silent cycle is a stalled host's, not a dead bus
     rig.server.set_bus_off(False)
     wait_for(lambda: "bus-off" not in rig.bus.health().reason, why=rig.bus.health)
 

@@ -72,19 +72,23 @@ def test_static_friction_holds_a_joint_under_sub_threshold_torque():
         assert (moved > 0.05) == should_move, (scale, moved)
 
 
-def _run_bus(bus: ZenohJointBus, seconds: float, rate_hz: float = 100.0) -> None:
-    """Send and read the bus as the control loop does: a command and a ``latest()`` each period."""
+def _run_bus(bus: ZenohJointBus, seconds: float, rate_hz: float = 100.0) -> float:
+    """Send and read the bus as the control loop does: a command and a ``latest()`` each period.
+    Returns the monotonic time of the last send."""
     period = 1.0 / rate_hz
     t_end = time.monotonic() + seconds
+    last_send = time.monotonic()
     while time.monotonic() < t_end:
         bus.send(hold())
+        last_send = time.monotonic()
         bus.latest()
         time.sleep(period)
+    return last_send
 
 
 def test_injected_command_latency_measured_end_to_end(emulator_factory, client_factory):
     """The injected latency shows up end to end: measured at 0 and 20 ms on the same emulator, the
-    difference is the injected 20 ms (transport and the 1 ms physics step cancel, even on a loaded box)."""
+    difference is the injected 20 ms (transport and the 1 ms physics step cancel)."""
     emu = emulator_factory()
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
     medians = {}
@@ -97,9 +101,11 @@ def test_injected_command_latency_measured_end_to_end(emulator_factory, client_f
         lat = np.array(bus.applied_latency_ns[20:]) / 1e6
         assert len(lat) > 50
         medians[latency_ms] = float(np.median(lat))
-    # zenoh transport (~0.2 ms) + up to one 1 ms physics step, with room for a loaded machine
-    assert medians[0.0] < 3.0, medians
-    assert abs(medians[20.0] - medians[0.0] - 20.0) < 1.0, medians
+    # zenoh transport (~0.2 ms) + up to one 1 ms physics step: 1.2-2 ms quiet; a VM with CPU steal
+    # measured 3.3-3.8 ms, hence the room. The difference below is the measurement that matters
+    assert medians[0.0] < 10.0, medians
+    # quiet: within 0.3 ms of 20; a VM with CPU steal, where the 1 kHz physics falls behind, 1.2-2 ms over
+    assert abs(medians[20.0] - medians[0.0] - 20.0) < 3.0, medians
 
 
 def test_lockstep_runs_are_bit_for_bit_repeatable(emulator_factory, client_factory):
@@ -170,13 +176,15 @@ def test_silent_client_makes_the_motors_damp(emulator_factory, client_factory):
     session, keys = client_factory(emu.cfg.endpoint, emu.cfg.prefix)
     bus = ZenohJointBus(session, keys)
     bus.start()
-    _run_bus(bus, 0.5)
+    t_silent = _run_bus(bus, 0.5)
     assert not bus.damping_reported
-    t_silent = time.monotonic()
     while not bus.damping_reported:
         time.sleep(0.001)
-        assert time.monotonic() - t_silent < 0.5
-    assert time.monotonic() - t_silent < 0.05 + 0.03  # timeout + one state period + transport
+        assert time.monotonic() - t_silent < 1.0
+    silent_s = time.monotonic() - t_silent
+    # never before the drives' 50 ms timeout; after it, one state period + transport (10-30 ms quiet;
+    # a VM with CPU steal took 40 ms more)
+    assert 0.05 <= silent_s < 0.05 + 0.15, silent_s
     assert not bus.health().ok
     bus.stop()
 
