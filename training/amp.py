@@ -29,6 +29,9 @@ from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
+from rsl_rl.utils.utils import reduce_gradients_in_buckets
+
+from training.distributed import AdvantagesOverRanks, broadcast_module
 
 NUM_JOINTS = NUM_POLICY_JOINTS
 JOINT_VEL_SCALE = 0.05  # ~10 rad/s swing velocities -> ~0.5, the size of the position deviations
@@ -144,14 +147,16 @@ def default_amp_cfg(data_path: str | None = None) -> dict:
     return cfg
 
 
-class AMPPPO(PPO):
-    """PPO whose rewards are mixed with an AMP style reward and which trains the discriminator."""
+class AMPPPO(AdvantagesOverRanks, PPO):
+    """PPO whose rewards are mixed with an AMP style reward and which trains the discriminator.
+
+    Under ``torchrun`` (``training.distributed``) the discriminator is data-parallel too: rank 0's
+    weights at start, its gradients averaged over the ranks; each rank keeps its own replay of the
+    policy's transitions (its own environments) and samples the same reference motion."""
 
     def __init__(self, actor: MLPModel, critic: MLPModel, storage: RolloutStorage, amp_cfg: dict | None = None,
                  **kwargs) -> None:
         super().__init__(actor, critic, storage, **kwargs)
-        if self.is_multi_gpu:
-            raise NotImplementedError("AMPPPO does not synchronise the discriminator across GPUs")
         self.amp_cfg = AMPConfig(**(amp_cfg or {}))
         group = self.amp_cfg.obs_group
         if group not in storage.observations.keys():
@@ -204,10 +209,16 @@ class AMPPPO(PPO):
             loss, stats = self.discriminator.loss(expert, self.replay.sample(n), self.amp_cfg.grad_penalty)
             self.disc_optimizer.zero_grad()
             loss.backward()
+            if self.is_multi_gpu:
+                reduce_gradients_in_buckets(self.discriminator.parameters(), self.gpu_world_size, self.grad_reduce_bucket_mb)
             self.disc_optimizer.step()
             for k, v in stats.items():
                 totals[k] = totals.get(k, 0.0) + v / steps
         return totals
+
+    def broadcast_parameters(self) -> None:
+        super().broadcast_parameters()
+        broadcast_module(self.discriminator)
 
     def train_mode(self) -> None:
         super().train_mode()

@@ -65,7 +65,16 @@ def main(argv: list[str] | None = None) -> int:
     tb.add_argument("--row", nargs=2, action="append", metavar=("NAME", "EVAL_JSON"), required=True,
                     help="a row: its name and a guidewalk-train eval's eval.json (repeat, in table order)")
     tb.add_argument("--out", type=Path, required=True, help="markdown file (a .json beside it)")
+    d = sub.add_parser("ddp-check", help="N gloo ranks on loopback make the update one process makes on all their data")
+    d.add_argument("--nproc", type=int, default=2, help="ranks to spawn")
+    d.add_argument("--tolerance", type=float, default=1e-5, help="largest parameter difference from one process")
     args = p.parse_args(argv)
+    if args.cmd == "ddp-check":
+        from training.ddp_check import report
+
+        if args.nproc < 2:
+            p.error("--nproc must be at least 2")
+        return report(args.nproc, args.tolerance)
     if args.cmd == "teacher":
         from training.teacher import train_teacher
 

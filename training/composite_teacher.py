@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from rsl_rl.runners import OnPolicyRunner
+from training.distributed import LocalRunner
 
 from drivers.robot import ROBOT
 from training.env import KuavoLocoEnv
@@ -53,7 +53,7 @@ def load_teacher(ckpt: TeacherCheckpoint, env: KuavoLocoEnv) -> TeacherFn:
     """The teacher actor's deterministic policy over ``env``'s ``policy`` observation group."""
     env.set_gain_blend(ckpt.gain_blend)
     cfg = copy.deepcopy(train_config(ckpt.preset, amp=False))
-    runner = OnPolicyRunner(env, cfg, log_dir=None, device="cpu")
+    runner = LocalRunner(env, cfg, log_dir=None, device="cpu")
     runner.load(str(ckpt.path), load_cfg={"actor": True}, strict=False)
     actor = runner.alg.actor.eval()
     for p in actor.parameters():

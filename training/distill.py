@@ -28,6 +28,7 @@ import torch
 from tqdm import tqdm
 
 from policy.networks import StudentNet
+from training.distributed import Ranks, average_gradients, broadcast_module, check_in_sync
 
 STUDENT_GROUPS = ("proprio", "height_scan", "depth")
 LABEL_GROUPS = ("teacher_action", "guidance")
@@ -90,6 +91,7 @@ class DAgger:
         self.dataset = AggregatedDataset(cfg.buffer_capacity, shapes, cfg.seed)
         self.round_index = 0
         self.update_times: list[float] = []
+        broadcast_module(student)  # under torchrun: every rank starts from rank 0's student
 
     def round(self) -> dict[str, float | None]:
         """One DAgger round; ``success``/``collision`` are the rates of the episodes that ended in it
@@ -126,6 +128,7 @@ class DAgger:
             guidance_loss = torch.nn.functional.mse_loss(guidance, batch["guidance"])
             self.optimizer.zero_grad()
             (action_loss + self.cfg.guidance_coef * guidance_loss).backward()
+            average_gradients(self.student)  # under torchrun: each rank's reservoir, one averaged step
             self.optimizer.step()
             losses.append(action_loss.item())
             guidance_losses.append(guidance_loss.item())
@@ -140,6 +143,7 @@ class DAgger:
         self.student.load_state_dict(state["student"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.round_index = int(state["round"])
+        broadcast_module(self.student)
 
 
 def atomic_torch_save(obj, path: Path) -> None:
@@ -149,19 +153,23 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def run_dagger(dagger: DAgger, out: Path, rounds: int, checkpoint_every: int = 5) -> Path:
-    """Run until ``rounds`` total rounds, checkpointing atomically (the dataset restarts on resume)."""
+    """Run until ``rounds`` total rounds, checkpointing atomically (the dataset restarts on resume).
+    Under torchrun every rank runs its rounds and rank 0 alone writes."""
+    ranks = Ranks.from_env()
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "stage1.pt"
     history = []
-    bar = tqdm(total=rounds, initial=min(dagger.round_index, rounds), desc="stage1[dagger]", unit="round")
+    bar = tqdm(total=rounds, initial=min(dagger.round_index, rounds), desc="stage1[dagger]", unit="round",
+               disable=not ranks.is_main)
     while dagger.round_index < rounds:
         stats = dagger.round()
+        check_in_sync({"student": dagger.student})
         history.append({"round": dagger.round_index, **stats})
         bar.update(1)
         bar.set_postfix_str(f"loss {stats['loss']:.4f} guidance {stats['guidance_loss']:.4f} "
                             f"success {'-' if stats['success'] is None else format(stats['success'], '.2f')} "
                             f"data {int(stats['dataset'])}")
-        if dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds:
+        if ranks.is_main and (dagger.round_index % checkpoint_every == 0 or dagger.round_index == rounds):
             atomic_torch_save(dagger.state_dict(), ckpt)
             with open(out / "stage1_log.jsonl", "a") as f:
                 for h in history:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from rsl_rl.runners import OnPolicyRunner
+from training.distributed import LocalRunner
 from tqdm import tqdm
 
 from drivers import wire
@@ -87,7 +87,7 @@ def evaluate_teacher(checkpoint: Path, preset: str = "cpu", episodes: int = 100,
         env.level[:] = lvl
         env._reset_envs(np.arange(episodes))
         env._refresh_views(np.arange(episodes))
-        runner = OnPolicyRunner(env, copy.deepcopy(train_config(preset, amp=cfg.amp)), log_dir=None, device="cpu")
+        runner = LocalRunner(env, copy.deepcopy(train_config(preset, amp=cfg.amp)), log_dir=None, device="cpu")
         runner.load(str(checkpoint), load_cfg={"actor": True}, strict=False)
         policy = runner.get_inference_policy()
         obs = env._observations()

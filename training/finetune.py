@@ -20,6 +20,7 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from policy.contract import DEFAULT_CONTRACT
+from training.distributed import AdvantagesOverRanks
 from policy.networks import (DEPTH_FEATURES, GUIDANCE_DIM, HIDDEN, SCAN_FEATURES, StudentNet, depth_encoder,
                              guidance_head, scan_encoder)
 
@@ -75,7 +76,7 @@ class BehaviourCloning:
         return torch.nn.functional.mse_loss(mean, batch.observations["teacher_action"][:original_batch_size])
 
 
-class PPOBC(PPO):
+class PPOBC(AdvantagesOverRanks, PPO):
     """PPO + bc_coef * BC. ``bc_coef = 0`` is the "w/o loco. teacher" ablation (RL objective only).
 
     ``critic_warmup_updates``: the first updates of this process train only the critic, the actor

@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from policy.contract import DEFAULT_CONTRACT
@@ -27,6 +26,7 @@ from policy.export import export_policy
 from policy.networks import HIDDEN, StudentNet
 from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.distill import DAgger, DAggerConfig, run_dagger
+from training.distributed import DataParallelRunner, check_in_sync, init
 from training.nav_env import KuavoNavEnv, NavConfig
 from training.route import RouteConfig
 from training.teacher import atomic_save
@@ -124,14 +124,18 @@ def _git_commit() -> str:
 
 def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterations: int | None = None,
                   torch_threads: int = 1) -> Path:
-    """Run the stages the ablation keeps, then export; returns the exported TorchScript path."""
+    """Run the stages the ablation keeps, then export; returns the exported TorchScript path.
+
+    Under ``torchrun`` both stages are data-parallel (``training.distributed``): each rank its own
+    environments and seed (DAgger: its own reservoir), the gradients averaged; rank 0 alone writes."""
     torch.set_num_threads(torch_threads)
-    torch.manual_seed(run.seed)
+    ranks = init("cpu")
+    torch.manual_seed(run.seed)  # the same initial student everywhere (and rank 0's is broadcast)
     run.out.mkdir(parents=True, exist_ok=True)
     p = PRESETS[run.preset]
     teacher = TeacherCheckpoint.read(run.teacher)
-    cfg = nav_config(run.preset, teacher, run.seed, run.nthread, navigation_guidance=run.ablation != "no_nav_guidance",
-                     route=run.route, levels=run.levels)
+    cfg = nav_config(run.preset, teacher, ranks.seed(run.seed), run.nthread,
+                     navigation_guidance=run.ablation != "no_nav_guidance", route=run.route, levels=run.levels)
     env = make_env(teacher, cfg)
     student = StudentNet()
     timings: dict[str, float] = {}
@@ -140,7 +144,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
                         "commit": _git_commit()}
     t0 = time.time()
     if run.stage1:
-        dcfg = replace(p["dagger"], seed=run.seed)
+        dcfg = replace(p["dagger"], seed=ranks.seed(run.seed))
         dagger = DAgger(env, student, dcfg)
         ckpt = run.out / "stage1.pt"
         if ckpt.exists():
@@ -150,20 +154,24 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
         provenance["stage1_rounds"] = dagger.round_index
     if run.stage2:
         bc = 0.0 if run.ablation == "no_loco_teacher" else 0.2
-        runner = OnPolicyRunner(env, copy.deepcopy(stage2_config(run.preset, bc)), log_dir=str(run.out / "tb"), device="cpu")
+        runner = DataParallelRunner(env, copy.deepcopy(stage2_config(run.preset, bc)),
+                                    log_dir=str(run.out / "tb") if ranks.is_main else None, device="cpu")
         ckpt = run.out / "stage2.pt"
         if ckpt.exists():
             runner.load(str(ckpt))
         elif run.stage1:
             runner.alg.actor.load_student(student)
         total = ppo_iterations or p["ppo_iterations"]
-        bar = tqdm(total=total, initial=min(runner.current_learning_iteration, total), desc="stage2[ppo+bc]", unit="it")
+        bar = tqdm(total=total, initial=min(runner.current_learning_iteration, total), desc="stage2[ppo+bc]", unit="it",
+                   disable=not ranks.is_main)
         while runner.current_learning_iteration < total:
             n = min(10, total - runner.current_learning_iteration)
             runner.learn(n)
             runner.current_learning_iteration += 1
             bar.update(n)
-            atomic_save(runner, ckpt, {})
+            check_in_sync({"actor": runner.alg.actor, "critic": runner.alg.critic})
+            if ranks.is_main:
+                atomic_save(runner, ckpt, {})
         bar.close()
         alg = runner.alg
         per_update = sum(alg.update_times) / max(1, len(alg.update_times))
@@ -173,6 +181,8 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     env.close()
     provenance["wall_s"] = time.time() - t0
     provenance["update_time_s"] = timings  # per gradient step (one minibatch), the paper's 0.08 s vs 0.24 s
+    if not ranks.is_main:
+        return run.out / "student.pt"  # rank 0's, once it has written it
     contract = DEFAULT_CONTRACT.with_gains(*teacher.gains())
     path = export_policy(student, run.out / "student.pt", contract, provenance=provenance)
     (run.out / "provenance.json").write_text(json.dumps(provenance, indent=1))

@@ -20,6 +20,8 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
+from training.distributed import DataParallelRunner, check_in_sync, init
+
 from training.env import ARMS, CommandConfig, EnvConfig, KuavoLocoEnv
 from training.rewards import RewardConfig
 from training.terrain import TerrainConfig
@@ -112,6 +114,14 @@ def _weights(env: KuavoLocoEnv) -> list[float] | None:
     return None if env.cfg.type_weights is None else [float(w) for w in env.cfg.type_weights]
 
 
+def trained_modules(runner: OnPolicyRunner) -> dict[str, torch.nn.Module]:
+    """What an update changes (the ranks must agree on all of it)."""
+    modules = {"actor": runner.alg.actor, "critic": runner.alg.critic}
+    if hasattr(runner.alg, "discriminator"):
+        modules["discriminator"] = runner.alg.discriminator
+    return modules
+
+
 def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
     tmp = path.with_suffix(".tmp")
     runner.save(str(tmp), infos)
@@ -120,14 +130,19 @@ def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
 
 def train_teacher(preset: str, out: Path, iterations: int | None = None, resume: bool = False, seed: int = 0,
                   nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True) -> Path:
-    """Train (or continue) the locomotion teacher; returns the checkpoint path."""
+    """Train (or continue) the locomotion teacher; returns the checkpoint path.
+
+    Under ``torchrun`` every rank runs its own environments (its own seed) and the updates are
+    data-parallel (``training.distributed``); rank 0 alone writes the checkpoint and the logs, and a
+    checkpoint resumes at any world size (a rank whose robots' levels were not saved draws them anew)."""
     torch.set_num_threads(torch_threads)
+    ranks = init("cpu")
     out.mkdir(parents=True, exist_ok=True)
-    ecfg = env_config(preset, seed, nthread)
+    ecfg = env_config(preset, ranks.seed(seed), nthread)
     ecfg.amp = amp
     env = KuavoLocoEnv(ecfg)
     cfg = train_config(preset, amp)
-    runner = OnPolicyRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb"), device="cpu")
+    runner = DataParallelRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb") if ranks.is_main else None, device="cpu")
     ckpt = out / "latest.pt"
     if not (resume and ckpt.exists()):
         # start from "do nothing": zero mean actions hold the default pose (stable at the curriculum's
@@ -151,9 +166,11 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
                 env.tile_type[:] = types
     total = iterations if iterations is not None else PRESETS[preset]["iterations"]
     start = runner.current_learning_iteration
-    (out / "config.json").write_text(json.dumps({"preset": preset, "seed": seed, "env": asdict(env.cfg),
-                                                 "train": {k: v for k, v in cfg.items()}}, indent=1, default=str))
-    bar = tqdm(total=total, initial=min(start, total), desc=f"teacher[{preset}]", unit="it")
+    if ranks.is_main:
+        (out / "config.json").write_text(json.dumps({"preset": preset, "seed": seed, "world_size": ranks.world_size,
+                                                     "env": asdict(env.cfg), "train": {k: v for k, v in cfg.items()}},
+                                                    indent=1, default=str))
+    bar = tqdm(total=total, initial=min(start, total), desc=f"teacher[{preset}]", unit="it", disable=not ranks.is_main)
     t0 = time.time()
     while runner.current_learning_iteration < total:
         n = min(chunk, total - runner.current_learning_iteration)
@@ -161,6 +178,9 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         runner.current_learning_iteration += 1
         bar.update(n)
         bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f}")
+        check_in_sync(trained_modules(runner))
+        if not ranks.is_main:
+            continue
         atomic_save(runner, ckpt, {"preset": preset, "seed": seed, "vx_max": env.vx_max, "wz_max": env.wz_max,
                                    "levels": env.level.tolist(), "tile_types": env.tile_type.tolist(),
                                    "type_weights": _weights(env), "gain_blend": env.gain_blend, "wall_s": time.time() - t0,
