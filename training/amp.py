@@ -201,7 +201,10 @@ class AMPPPO(AdvantagesOverRanks, PPO):
     def _update_discriminator(self) -> dict[str, float]:
         steps = self.num_learning_epochs * self.num_mini_batches
         totals: dict[str, float] = {}
-        if self.replay.size == 0:
+        empty = torch.tensor(float(self.replay.size == 0), device=self.device)
+        if self.is_multi_gpu:  # every rank steps, or none: a rank alone in an all-reduce would wait for ever
+            torch.distributed.all_reduce(empty, op=torch.distributed.ReduceOp.MAX)
+        if empty.item():
             return totals
         n = self.amp_cfg.batch_size
         for _ in range(steps):
