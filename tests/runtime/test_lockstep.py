@@ -72,21 +72,36 @@ def test_lockstep_stand_runs_on_simulated_time_with_every_sample(tmp_path):
     assert s["emulator"]["counters"]["cmd_applied"] >= 140
 
 
+def _ticks(out) -> dict[float, dict]:
+    """The flight recorder's ticks of a run, by their (simulated) time."""
+    from mcap.reader import make_reader
+
+    with open(out / "flight.mcap", "rb") as f:
+        ticks = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "tick"]
+    return {t["t"]: t for t in ticks}
+
+
 def test_shipped_student_walks_to_the_flat_goal_in_lockstep_and_repeats_exactly(tmp_path):
     """The main job through the whole runtime (zenoh bus, depth camera, 1 kHz PD, 2 ms command latency)
-    on simulated time: arrives without falling, and the same seed gives the same run."""
-    runs = [_lockstep_run(tmp_path / f"run{i}", "--scene", "flat", "--goal", "5,0,0", "--duration", "30")
-            for i in range(2)]
-    for s in runs:
-        assert s["goal_reached"] and not s["fell"] and s["stop_reason"] == "goal reached", s["faults"]
-        assert s["lockstep"]["late_arrivals"] == {} and s["overruns"] == 0
-        assert 4.5 <= s["path_length_m"] <= 6.0
-        # no budget given: training's rule for the goal's distance at the start, plus the runtime's extra
-        extra = s["config"]["extra_time_budget_s"]
-        assert s["time_budget_s"] == pytest.approx(5.0 / 0.5 + 4.0 + extra, abs=0.3)
-        assert s["time_to_goal_s"] < s["time_budget_s"]
-    assert runs[0]["time_to_goal_s"] == pytest.approx(runs[1]["time_to_goal_s"], abs=1e-9)
-    assert runs[0]["path_length_m"] == runs[1]["path_length_m"]
+    on simulated time: arrives without falling, and the same seed gives the same run (a second, shorter
+    run repeats the first one's ticks exactly, standing up and walking)."""
+    s = _lockstep_run(tmp_path / "run0", "--scene", "flat", "--goal", "5,0,0", "--duration", "30")
+    assert s["goal_reached"] and not s["fell"] and s["stop_reason"] == "goal reached", s["faults"]
+    assert s["lockstep"]["late_arrivals"] == {} and s["overruns"] == 0
+    assert 4.5 <= s["path_length_m"] <= 6.0
+    # no budget given: training's rule for the goal's distance at the start, plus the runtime's extra
+    extra = s["config"]["extra_time_budget_s"]
+    assert s["time_budget_s"] == pytest.approx(5.0 / 0.5 + 4.0 + extra, abs=0.3)
+    assert s["time_to_goal_s"] < s["time_budget_s"]
+    again = _lockstep_run(tmp_path / "run1", "--scene", "flat", "--goal", "5,0,0", "--duration", "8")
+    assert again["stop_reason"] == "duration" and again["recorder"]["dropped"] == s["recorder"]["dropped"] == 0
+    first, second = _ticks(tmp_path / "run0"), _ticks(tmp_path / "run1")
+    end = max(second) - 0.1  # the second run's own ending (duration, then the shutdown) is not the first's
+    common = [t for t in sorted(second) if t < end]
+    assert len(common) > 300 and sum(second[t]["state"] == "WALK" for t in common) > 150
+    for t in common:
+        a, b = first[t], second[t]
+        assert (a["state"], a["q"], a["targets"], a["base"]) == (b["state"], b["q"], b["targets"], b["base"]), t
 
 
 def _halts(events: list[dict], reason: str, fell: bool = False) -> None:
