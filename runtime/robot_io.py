@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 from drivers.robot import ROBOT, RobotDescription
-
 from perception.depth import DepthTransform
 
 if TYPE_CHECKING:

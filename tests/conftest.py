@@ -118,6 +118,7 @@ class Hil:
         from runtime.sim_link import start_emulator
 
         self.cfg = config_from_dict(rig.config, "the HIL rig")
+        self.dds_domain = None
         extra = ["--motor-timeout-ms", str(rig.motor_timeout_ms)] + (["--can-port", "0"] if bus == "can" else [])
         if bus == "leju":
             from drivers.leju.domain import free_domain_id
@@ -129,7 +130,7 @@ class Hil:
         self.imu = None
         # the bus exactly as ``guidewalk-run --sim --bus ...`` opens it
         self.bus, self.imu = sim_joint_bus(argparse.Namespace(bus=bus), self.cfg, self.link,
-                                           getattr(self, "dds_domain", None), lambda kind, data: None)
+                                           self.dds_domain, lambda kind, data: None)
         if bus == "can":
             self.can = self.bus.buses[-1]
         self.imu = self.imu or ZenohImu(self.link.session, keys)

@@ -29,9 +29,8 @@ from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
-from rsl_rl.utils.utils import reduce_gradients_in_buckets
 
-from training.distributed import AdvantagesOverRanks, broadcast_module
+from training.distributed import AdvantagesOverRanks, average_gradients, broadcast_module
 
 NUM_JOINTS = NUM_POLICY_JOINTS
 JOINT_VEL_SCALE = 0.05  # ~10 rad/s swing velocities -> ~0.5, the size of the position deviations
@@ -212,8 +211,7 @@ class AMPPPO(AdvantagesOverRanks, PPO):
             loss, stats = self.discriminator.loss(expert, self.replay.sample(n), self.amp_cfg.grad_penalty)
             self.disc_optimizer.zero_grad()
             loss.backward()
-            if self.is_multi_gpu:
-                reduce_gradients_in_buckets(self.discriminator.parameters(), self.gpu_world_size, self.grad_reduce_bucket_mb)
+            average_gradients(self.discriminator)  # under torchrun: the ranks' mean, as PPO's own
             self.disc_optimizer.step()
             for k, v in stats.items():
                 totals[k] = totals.get(k, 0.0) + v / steps

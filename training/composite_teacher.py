@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from training.distributed import LocalRunner
 
 from drivers.robot import ROBOT
+from training.distributed import LocalRunner
 from training.env import KuavoLocoEnv
 from training.nav_env import TeacherFn
 from training.teacher import train_config

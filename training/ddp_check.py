@@ -10,12 +10,13 @@ job on a new cluster; CI runs it on two CPU ranks.
 from __future__ import annotations
 
 import os
-import socket
 import tempfile
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+
+from drivers.zenoh_link import free_port
 
 OBS_DIM, NUM_ACTIONS, STEPS, ENVS_PER_RANK = 10, 4, 8, 6
 
@@ -99,12 +100,6 @@ def _rank_main(rank: int, world_size: int, port: int, out: str, perturb_rank: in
         torch.distributed.destroy_process_group()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def check(world_size: int = 2, perturb_rank: int | None = None) -> dict:
     """Run the N-rank and the one-process update; the largest differences found, and what
     ``check_in_sync`` said on rank 0 (``perturb_rank`` nudges that rank's actor after the update)."""
@@ -115,7 +110,7 @@ def check(world_size: int = 2, perturb_rank: int | None = None) -> dict:
     torch.set_num_threads(1)
     reference = _parameters(one_update(1, 0, world_size))
     with tempfile.TemporaryDirectory() as tmp:
-        mp.start_processes(_rank_main, args=(world_size, _free_port(), tmp, perturb_rank), nprocs=world_size,
+        mp.start_processes(_rank_main, args=(world_size, free_port(), tmp, perturb_rank), nprocs=world_size,
                            start_method="spawn")
         ranks = [torch.load(Path(tmp) / f"rank{r}.pt") for r in range(world_size)]
     params = [r["parameters"] for r in ranks]

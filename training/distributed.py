@@ -56,9 +56,6 @@ class Ranks:
         """Each rank's own seed: other environments, terrain draws and exploration noise per rank."""
         return seed + 7919 * self.rank
 
-    def device(self, device: str) -> str:
-        """The rank's device: ``cuda`` becomes ``cuda:LOCAL_RANK``; CPU stays."""
-        return f"cuda:{self.local_rank}" if device.startswith("cuda") and self.distributed else device
 
 
 def init(device: str) -> Ranks:
@@ -116,8 +113,10 @@ def check_in_sync(modules: dict[str, torch.nn.Module]) -> None:
 class DataParallelRunner(OnPolicyRunner):
     """rsl_rl's runner, joining the ``torchrun`` job with gloo on CPU or NCCL on CUDA (see the module doc)."""
 
+    joins_the_job = True
+
     def _configure_multi_gpu(self) -> None:
-        ranks = init(self.device)
+        ranks = init(self.device) if self.joins_the_job else Ranks()
         self.gpu_world_size, self.gpu_global_rank, self.gpu_local_rank = ranks.world_size, ranks.rank, ranks.local_rank
         self.is_distributed = ranks.distributed
         if not ranks.distributed:
@@ -156,12 +155,9 @@ class SyncedPPO(AdvantagesOverRanks, PPO):
     """rsl_rl's PPO with the advantages normalised over every rank (``AdvantagesOverRanks``)."""
 
 
-class LocalRunner(OnPolicyRunner):
+class LocalRunner(DataParallelRunner):
     """rsl_rl's runner that never joins a ``torchrun`` job: for loading a frozen policy (the composite
     teacher that labels DAgger's states, an evaluation) inside a rank, where a plain runner would
     try to join the job itself."""
 
-    def _configure_multi_gpu(self) -> None:
-        self.gpu_world_size, self.gpu_global_rank, self.gpu_local_rank = 1, 0, 0
-        self.is_distributed = False
-        self.cfg["multi_gpu"] = None
+    joins_the_job = False

@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from training.distributed import LocalRunner
 from tqdm import tqdm
 
 from drivers import wire
 from sim_hw.geometry import Scene
 from sim_hw.scenes import build_scene
 from training.composite_teacher import TeacherCheckpoint
+from training.distributed import LocalRunner
 from training.env import KuavoLocoEnv
 from training.teacher import env_config, train_config
 from training.terrain import TERRAIN_TYPES, level_params

@@ -20,9 +20,9 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from policy.contract import DEFAULT_CONTRACT
-from training.distributed import AdvantagesOverRanks
 from policy.networks import (DEPTH_FEATURES, GUIDANCE_DIM, HIDDEN, SCAN_FEATURES, StudentNet, depth_encoder,
                              guidance_head, scan_encoder)
+from training.distributed import AdvantagesOverRanks
 
 
 STUDENT_PARTS = ("scan_encoder", "depth_encoder", "guidance_head", "mlp")

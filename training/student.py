@@ -29,7 +29,7 @@ from training.distill import DAgger, DAggerConfig, run_dagger
 from training.distributed import DataParallelRunner, check_in_sync, init
 from training.nav_env import KuavoNavEnv, NavConfig
 from training.route import RouteConfig
-from training.teacher import atomic_save
+from training.teacher import atomic_save, trained_modules
 from training.terrain import TERRAIN_TYPES, TerrainConfig
 
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
@@ -169,7 +169,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
             runner.learn(n)
             runner.current_learning_iteration += 1
             bar.update(n)
-            check_in_sync({"actor": runner.alg.actor, "critic": runner.alg.critic})
+            check_in_sync(trained_modules(runner))
             if ranks.is_main:
                 atomic_save(runner, ckpt, {})
         bar.close()

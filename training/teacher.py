@@ -21,7 +21,6 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from training.distributed import DataParallelRunner, check_in_sync, init
-
 from training.env import ARMS, CommandConfig, EnvConfig, KuavoLocoEnv
 from training.rewards import RewardConfig
 from training.terrain import TerrainConfig

@@ -135,9 +135,8 @@ def test_a_bad_config_exits_2_naming_the_key_before_anything_opens(tmp_path, cap
     import subprocess
     import sys
 
-    from runtime.cli import main
-
     from drivers.zenoh_link import free_port
+    from runtime.cli import main
 
     port = free_port()
     for bad, key in (({"safety": 5}, "safety must be an object"), ({"rate_hz": "50"}, "rate_hz must be a number"),
