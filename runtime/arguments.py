@@ -31,7 +31,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--time-budget", type=float, default=None, help="seconds allowed for the goal")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = until goal/fall/Ctrl-C)")
     p.add_argument("--stand-after-goal", type=float, default=0.0, metavar="S",
-                   help="at the goal, stand S seconds before the run ends (a HIL check that it stays up)")
+                   help="at the --goal, stand S seconds before the run ends (a HIL check that it stays up); "
+                        "goals set over teleop never end the run")
     p.add_argument("--policy", type=Path, default=None, help=f"exported student (default {DEFAULT_POLICY.name} if installed)")
     p.add_argument("--stand-only", action="store_true",
                    help="load no policy, never WALK (bring-up, and HIL of the safety chain)")

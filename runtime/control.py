@@ -36,7 +36,8 @@ from runtime.latch import LatchFile
 from runtime.policy_runner import PolicyRunner
 from runtime.safety import SafetyLayer, check_watchdogs
 from runtime.state_machine import Mode, StateMachine
-from runtime.timing import TickStats
+from runtime.sched_stats import ThreadSchedStat
+from runtime.timing import LATE_WAKE_MS, TickStats
 
 log = logging.getLogger(__name__)
 
@@ -205,6 +206,8 @@ class ControlLoop:
         period = self.cfg.period_s
         spin = self.cfg.spin_us * 1e-6
         clock = self.clock
+        sched = ThreadSchedStat()  # what each late wake and each tick's work waited for (runtime.sched_stats)
+        before = sched.read()
         deadline = clock.now() + period
         try:
             while not self._stop.is_set():
@@ -212,12 +215,19 @@ class ControlLoop:
                 if self._stop.is_set():
                     break
                 wake = clock.now()
+                woke, work_t0 = sched.read(), time.perf_counter()
                 lateness = wake - deadline
+                if lateness * 1e3 > LATE_WAKE_MS and woke is not None and before is not None:
+                    self.stats.late_wake(lateness * 1e3, (woke[1] - before[1]) / 1e6)
                 late = lateness * 1e3 > self.cfg.safety.overrun_ms
                 if late:  # woke too late to act on fresh data: hold the last targets
                     self._overrun(lateness)
                 else:
                     self._tick(wake, lateness)
+                before = sched.read()
+                if not late and woke is not None and before is not None:
+                    self.stats.work_split((time.perf_counter() - work_t0) * 1e3, (before[0] - woke[0]) / 1e6,
+                                          (before[1] - woke[1]) / 1e6)
                 deadline += period
                 behind = clock.now() - deadline
                 if behind > 0:  # the work ran past the next deadline: an overrun; skip whole periods
@@ -233,6 +243,7 @@ class ControlLoop:
             self._send_damping("crash")
             self.state.mode, self.state.reason = Mode.DAMP.value, "control loop crashed"
         finally:
+            sched.close()
             clock.detach()
 
     def _heartbeat(self, on_time: bool) -> None:

@@ -126,12 +126,18 @@ class FlightRecorder:
         """A state change, fault, teleop request...; kept in the ring too; never raises."""
         self._record("event", {"kind": kind, **fields})
 
-    def _record(self, channel: str, fields: dict, images: dict | None = None) -> None:
+    def record(self, channel: str, fields: dict, images: dict | None, mono: float, log_ns: int) -> None:
+        """A record stamped by another process (``runtime.recorder_process``): ``mono`` is its
+        monotonic clock (the ring's age), ``log_ns`` its wall clock; never raises."""
+        self._record(channel, fields, images, (mono, log_ns))
+
+    def _record(self, channel: str, fields: dict, images: dict | None = None,
+                stamps: tuple[float, int] | None = None) -> None:
         try:
-            mono = time.monotonic()
+            mono, log_ns = stamps if stamps is not None else (time.monotonic(), time.time_ns())
             fields.setdefault("t", mono)
             snap = self._snapshot(fields, 0)
-            item = (channel, time.time_ns(), snap, images)
+            item = (channel, log_ns, snap, images)
             with self._lock:
                 self._stats["ticks" if channel == "tick" else "events"] += 1
                 if channel == "tick":

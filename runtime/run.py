@@ -70,7 +70,6 @@ class Run:
         self.goal_budget_s: float | None = None  # the --goal's time budget, once it is set
         self.operator_damped = False  # an operator's e-stop or damp: the sim run then holds the latch as the robot does
         self.teleop = None
-        self.live_view = None
         # set as the run opens its parts (main): the links, the sources, the recorder and the loop
         self.link = self.gt = self.perception = None
         self.closers: list = []
@@ -89,14 +88,22 @@ class Run:
 
     async def main(self) -> int:
         from runtime.policy_runner import PolicyRunner
-        from runtime.recorder import FlightRecorder, recover_torn
-        from runtime.systemd import SdNotifier, WatchdogPinger
 
         args = self.args
         goal = parse_goal(args.goal)
         policy = load_student(args.policy, args.stand_only)
         runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
-        self.live_view = self.open_live_view()  # a port in use refuses the run before any link opens
+        self.recorder = self.open_recorder()  # a Foxglove port in use refuses the run before any link opens
+        try:
+            return await self.run_recorded(goal, policy, runner)
+        finally:
+            self.recorder.close()  # idempotent: a refusal after this point must not leave the child behind
+
+    async def run_recorded(self, goal, policy, runner) -> int:
+        """Open the links and drivers, arm the loop and supervise it; shut everything down after."""
+        from runtime.systemd import SdNotifier, WatchdogPinger
+
+        args = self.args
         if args.sim:  # claim the teleop endpoint first, so the emulator's free-port pick cannot take it
             self.teleop_session = self.open_teleop_session()
             bus, imu, extero, pose_src, parts, keys = self.open_sim(policy)
@@ -110,11 +117,6 @@ class Run:
         except (OSError, RuntimeError) as e:
             self.close_io(parts)
             raise SystemExit(f"guidewalk-run: a driver did not start: {e}") from None
-        args.out.mkdir(parents=True, exist_ok=True)
-        recovered = recover_torn(args.out / "flight.mcap")  # a killed run's recording, before it is overwritten
-        self.recorder = FlightRecorder(args.out / "flight.mcap", rate_hz=self.cfg.rate_hz, view=self.live_view)
-        if recovered is not None:
-            self.event("recording_recovered", {"path": str(recovered)})
         self.notifier = SdNotifier()
         self.pinger = WatchdogPinger(self.notifier)
         loop = ControlLoop(self.cfg, bus, imu, pose=pose_src, extero=extero, policy=runner,
@@ -147,25 +149,34 @@ class Run:
             if self.lockstep is not None:
                 self.lockstep.stop()
             self.recorder.close()
-            if self.live_view is not None:
-                self.live_view.close()
             self.write_run_folder(loop)
             self.notifier.close()
             self.teleop_session.close()
             self.close_io(parts)
 
-    def open_live_view(self):
-        """The Foxglove server of ``--foxglove``, or None; a port it cannot bind stops the run before arming."""
-        if self.args.foxglove is None:
-            return None
-        from runtime.live_view import LiveView
+    def open_recorder(self):
+        """The flight recorder's process (``runtime.recorder_process``), serving the Foxglove view of
+        ``--foxglove`` too; a killed run's torn recording is recovered first. A port the view cannot bind
+        stops the run before anything is armed."""
+        from runtime.recorder import recover_torn
+        from runtime.recorder_process import RecorderError, RecorderProcess
 
+        out = self.args.out
+        out.mkdir(parents=True, exist_ok=True)
+        recovered = recover_torn(out / "flight.mcap")  # a killed run's recording, before it is overwritten
+        simulated = getattr(self.clock, "simulated", False)
         try:
-            view = LiveView(self.args.foxglove)
-        except (ValueError, RuntimeError, OSError) as e:
-            raise SystemExit(f"guidewalk-run: --foxglove {self.args.foxglove}: {e}") from None
-        self.event("foxglove", {"url": view.url})
-        return view
+            recorder = RecorderProcess(out / "flight.mcap", rate_hz=self.cfg.rate_hz, foxglove_port=self.args.foxglove,
+                                       lossless=simulated)
+        except (RecorderError, OSError) as e:
+            what = f"--foxglove {self.args.foxglove}" if self.args.foxglove is not None else "the flight recorder"
+            raise SystemExit(f"guidewalk-run: {what}: {e}") from None
+        self.recorder = recorder
+        if recovered is not None:
+            self.event("recording_recovered", {"path": str(recovered)})
+        if recorder.view_url is not None:
+            self.event("foxglove", {"url": recorder.view_url})
+        return recorder
 
     def open_teleop_session(self):
         """The teleop server's own zenoh session: its endpoint, mutual TLS and access control when the
@@ -356,7 +367,9 @@ class Run:
                     print("\r" + self.status_line(loop), end="", flush=True)
                 elif len(self.trajectory) % 20 == 0:  # logs and pipes: one line every 2 s
                     print(self.status_line(loop), flush=True)
-            if st.goal_reached and st.mode == Mode.STAND.value:
+            # the command line's goal ends the run once reached; a teleop goal never does (a service walks
+            # goal after goal)
+            if goal is not None and st.goal_reached and st.mode == Mode.STAND.value:
                 reached_at = reached_at or now
                 if now - reached_at >= args.stand_after_goal:
                     self.stop_reason = "goal reached"
@@ -442,7 +455,7 @@ class Run:
                    "seed": self.args.seed, "rig": self.args.rig if sim else None,
                    "command_latency_ms": self.args.latency_ms if sim else None, "realtime": loop.rt_report,
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
-                   "foxglove": None if self.live_view is None else self.live_view.stats,
+                   "foxglove": self.recorder.view_stats,
                    "exteroception": self.extero_final, "joint_bus": bus_report(loop.bus),
                    "emulator": self.emulator_final, "lockstep": None if self.lockstep is None else self.lockstep.report()}
         scene = self.scene if sim else None

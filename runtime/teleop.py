@@ -8,11 +8,13 @@ size is checked before anything is read, the JSON's depth and members are bounde
 type-, finiteness- and range-checked and unknown fields are refused, so a typo never turns into motion.
 
 Load cannot starve the robot: zenoh holds each role's requests in a ring (it drops the oldest of a
-flood in its own threads, with no Python and no GIL), and the answer thread takes at most
-``max_processed_hz`` of them per second. The e-stop role's ring is drained first, e-stops skip the
-rate limit, and an e-stop on the operator's key jumps that queue. A failure in one request is
-answered and counted; a dead answer thread is restarted by the status thread, and both show in
-``health()`` and in the events.
+flood in its own threads, with no Python and no GIL), and each role's answer thread takes at most its
+share of ``max_processed_hz`` of them per second. An idle server runs no Python: every answer thread
+waits inside zenoh's ``recv()``, which releases the GIL, so no thread of the runtime's process wakes
+until a request comes (a 1 kHz poll here held the GIL for 8 % of the time any thread did). The e-stop
+role has a thread of its own, e-stops skip the rate limit, and an e-stop on the operator's key jumps
+that queue. Answers are taken one at a time. A failure in one request is answered and counted; a dead
+answer thread is restarted by the status thread, and both show in ``health()`` and in the events.
 """
 from __future__ import annotations
 
@@ -225,7 +227,8 @@ class TeleopServer:
         self._restarts = 0
         self._last_error: str | None = None
         self._stop = threading.Event()
-        self._answer: threading.Thread | None = None
+        self._answer: dict[str, threading.Thread] = {}  # per role, each waiting in its ring's recv()
+        self._answer_lock = threading.Lock()  # one answer at a time: the limiter, verifier and handle are shared
         self._status_thread: threading.Thread | None = None
         self._queryables: dict[str, Any] = {}
         self.serving = False  # True from start() until stop() began: requests are being taken
@@ -237,29 +240,41 @@ class TeleopServer:
                             for role in ROLES}
         self._publisher = self.session.declare_publisher(self.keys.status)
         self._stop.clear()
-        self._answer = self._spawn_answer()
+        self._answer = {role: self._spawn_answer(role) for role in ROLES}
         self._status_thread = threading.Thread(target=self._publish_status, name="teleop-status", daemon=True)
         self._status_thread.start()
         self.serving = True
 
-    def _spawn_answer(self) -> threading.Thread:
-        t = threading.Thread(target=self._serve, name="teleop-answer", daemon=True)
+    def _spawn_answer(self, role: str) -> threading.Thread:
+        t = threading.Thread(target=self._serve, args=(role,), name=f"teleop-{role}", daemon=True)
         t.start()
         return t
+
+    def _wake(self, role: str) -> None:
+        """A local query to the role's key: its thread returns from ``recv()`` and sees the stop."""
+        try:
+            self.session.get(role_key(self.keys.prefix, role), timeout=0.05)
+        except Exception:  # noqa: BLE001 - a closed session: recv() has returned already
+            log.debug("no wake-up query for %s", role, exc_info=True)
 
     def stop(self) -> None:
         """Stop taking requests at once, then the threads, then the queryables."""
         self.serving = False
-        self._stop.set()  # the answer thread takes nothing more; what waits in the rings is dropped below
-        for t in (self._answer, self._status_thread):
+        self._stop.set()  # the answer threads take nothing more; what waits in the rings is dropped below
+        for role in self._answer:
+            self._wake(role)
+        for t in (*self._answer.values(), self._status_thread):
             if t is not None:
                 t.join(timeout=2.0)
-        for q in self._queryables.values():
-            q.undeclare()
+        for role, q in self._queryables.items():
+            try:
+                q.undeclare()
+            except RuntimeError:  # its thread is still inside recv(): the session's close ends both
+                log.warning("teleop %s queryable still in use at stop; left to the session's close", role)
         self._queryables = {}
         if self._status_thread is not None:
             self._publisher.undeclare()
-        self._answer = self._status_thread = None
+        self._answer, self._status_thread = {}, None
 
     def __enter__(self) -> "TeleopServer":
         self.start()
@@ -277,18 +292,23 @@ class TeleopServer:
     def health(self) -> dict[str, Any]:
         """Whether requests are being answered (an operator must never see a healthy robot that cannot
         be e-stopped), how often the answer thread was restarted, and its last failure."""
-        alive = self._answer is not None and self._answer.is_alive()
+        alive = len(self._answer) == len(ROLES) and all(t.is_alive() for t in self._answer.values())
         with self._lock:
             return {"serving": self.serving and alive, "restarts": self._restarts, "last_error": self._last_error,
                     "signed": self._verifier is not None,
                     "answered": sum(self._accepted.values()) + sum(self._rejected.values())}
 
     # --- requests ---------------------------------------------------------------------------
-    def _serve(self) -> None:
+    def _serve(self, role: str) -> None:
         pending: deque[_Incoming] = deque()
         while not self._stop.is_set():
             try:
-                self._serve_once(pending)
+                self._serve_once(role, pending)
+            except zenoh.ZError:  # the ring is closed: the session is going away
+                if self._stop.is_set() or not self.serving:
+                    return
+                log.exception("teleop %s ring failed; it goes on", role)
+                time.sleep(0.1)
             except Exception as e:  # a zenoh call that failed: count it and carry on taking requests
                 log.exception("teleop answer loop failed; it goes on")
                 with self._lock:
@@ -296,43 +316,38 @@ class TeleopServer:
                     self._rejected["internal_error"] += 1
                 time.sleep(0.01)
 
-    def _serve_once(self, pending: deque[_Incoming]) -> None:
-        """One step: e-stops first, then a batch of the other roles' requests, one answered."""
-        if self._take("estop", pending, estop_only=True):
-            return
+    def _serve_once(self, role: str, pending: deque[_Incoming]) -> None:
+        """One step of a role's thread: wait for a request (without the GIL), take the few behind it,
+        answer one, e-stops first."""
         if not pending:
-            for role in ("operator", "observer"):
-                self._take(role, pending)
-        if not pending:
-            time.sleep(0.001)
-            return
+            query = self._queryables[role].recv()
+            if self._stop.is_set():
+                query.drop()
+                return
+            self._wait_for_budget(role)
+            pending.append(self._incoming(query, role))
+            self._take(role, pending)
         item = next((p for p in pending if p.is_estop), pending[0])
         pending.remove(item)
-        self._answer_safely(item)
+        with self._answer_lock:
+            self._answer_safely(item)
 
-    def _take(self, role: str, pending: deque[_Incoming], estop_only: bool = False) -> bool:
-        """Move up to the processing budget's worth of one role's queries into ``pending`` (the e-stop
-        role's are answered at once); True if any came. Beyond the budget they wait in zenoh's ring."""
-        queryable = self._queryables.get(role)
-        took = False
+    def _wait_for_budget(self, role: str) -> None:
+        """Over the role's processing budget, sleep: what comes meanwhile waits in zenoh's ring."""
         budget = self._budgets[role]
-        while queryable is not None:
-            if not budget.take(time.monotonic()):
-                time.sleep(0.001)  # over budget: zenoh's ring absorbs the rest, without the GIL
-                return took
+        while not budget.take(time.monotonic()) and not self._stop.is_set():
+            time.sleep(0.001)
+
+    def _take(self, role: str, pending: deque[_Incoming]) -> None:
+        """Move up to 8 of the role's waiting queries into ``pending`` (within its processing budget),
+        so an e-stop among them is answered first; the rest wait in zenoh's ring."""
+        queryable, budget = self._queryables[role], self._budgets[role]
+        while len(pending) < 8 and budget.take(time.monotonic()):
             query = queryable.try_recv()
             if query is None:
                 budget.refund()
-                return took
-            took = True
-            item = self._incoming(query, role)
-            if estop_only:
-                self._answer_safely(item)
-            else:
-                pending.append(item)
-                if len(pending) >= 8:
-                    return took
-        return took
+                return
+            pending.append(self._incoming(query, role))
 
     def _incoming(self, query: zenoh.Query, role: str) -> _Incoming:
         """Decode one query, refusing an oversized payload before a byte of it is copied."""
@@ -428,14 +443,15 @@ class TeleopServer:
     # --- status and supervision ------------------------------------------------------------
     def _supervise(self) -> None:
         """Restart a dead answer thread (it catches per request, so only a bug can kill it)."""
-        if self._stop.is_set() or self._answer is None or self._answer.is_alive():
-            return
-        with self._lock:
-            self._restarts += 1
-            n = self._restarts
-        log.error("teleop answer thread died; restarting it (restart %d)", n)
-        self._on_event("teleop_restarted", {"restarts": n})
-        self._answer = self._spawn_answer()
+        for role, thread in list(self._answer.items()):
+            if self._stop.is_set() or thread.is_alive():
+                continue
+            with self._lock:
+                self._restarts += 1
+                n = self._restarts
+            log.error("teleop %s answer thread died; restarting it (restart %d)", role, n)
+            self._on_event("teleop_restarted", {"restarts": n, "role": role})
+            self._answer[role] = self._spawn_answer(role)
 
     def _publish_status(self) -> None:
         logged: set[str] = set()

@@ -4,13 +4,18 @@ from __future__ import annotations
 import numpy as np
 
 _CAP = 1 << 20  # ~5.8 h at 50 Hz
+LATE_WAKE_MS = 0.5  # a wake later than this is explained in the summary (what it waited for)
+_LATE_CAP = 1 << 14
 
 
 class TickStats:
     def __init__(self, capacity: int = _CAP):
-        # lateness, observe, infer, send (s), sensor->command, joint-state age, IMU age (ms); float32 halves
-        # the table's memory (29 MB) and keeps microseconds
-        self._a = np.full((capacity, 7), np.nan, dtype=np.float32)
+        # lateness, observe, infer, send (s), sensor->command, joint-state age, IMU age (ms), then the tick's
+        # whole work (wake to the recorder's record), its time on a CPU and waiting for one (ms,
+        # runtime.sched_stats); float32 halves the memory (40 MB) and keeps microseconds
+        self._a = np.full((capacity, 10), np.nan, dtype=np.float32)
+        self._late = np.full((_LATE_CAP, 2), np.nan, dtype=np.float32)  # late wakes: lateness, run-queue wait (ms)
+        self.late_wakes = 0
         self.n = 0
         self.overruns = 0
         self.max_overrun_ms = 0.0
@@ -20,8 +25,48 @@ class TickStats:
         i = self.n % len(self._a)
         nan = np.nan
         self._a[i] = (lateness, observe, infer, send, nan if s2c_ms is None else s2c_ms,
-                      nan if joint_age_ms is None else joint_age_ms, nan if imu_age_ms is None else imu_age_ms)
+                      nan if joint_age_ms is None else joint_age_ms, nan if imu_age_ms is None else imu_age_ms,
+                      nan, nan, nan)  # the work's split comes after the tick (work_split)
         self.n += 1
+
+    def work_split(self, wall_ms: float, on_cpu_ms: float, runnable_ms: float) -> None:
+        """The last tick's work: wall time, on a CPU and waiting for one (the rest of it, it slept)."""
+        if self.n:
+            self._a[(self.n - 1) % len(self._a), 7:10] = (wall_ms, on_cpu_ms, runnable_ms)
+
+    def late_wake(self, lateness_ms: float, runnable_ms: float) -> None:
+        """A wake over ``LATE_WAKE_MS`` late and how much of it the thread was runnable (waiting for a core)."""
+        self._late[self.late_wakes % _LATE_CAP] = (lateness_ms, runnable_ms)
+        self.late_wakes += 1
+
+    def lateness_causes(self) -> dict:
+        """What the late wakes waited for: a core (run-queue time) or something else (the GIL, the timer)."""
+        rows = self._late[:min(self.late_wakes, _LATE_CAP)]
+        rows = rows[np.isfinite(rows).all(axis=1)]
+        late, runq = rows[:, 0], np.minimum(rows[:, 1], rows[:, 0])
+        total = float(late.sum())
+        return {"threshold_ms": LATE_WAKE_MS, "count": self.late_wakes,
+                "waiting_for_a_cpu_ms": round(float(runq.sum()), 3),
+                "waiting_for_the_gil_or_timer_ms": round(total - float(runq.sum()), 3),
+                "mostly_cpu": int((runq >= 0.5 * late).sum()), "mostly_gil_or_timer": int((runq < 0.5 * late).sum())}
+
+    def work_causes(self) -> dict:
+        """The tick work's wall time (wake to the recorder's record) split into on a CPU, runnable, and
+        blocked (the GIL or I/O): p99 of each over all ticks, and the mean split of the slowest 1 %."""
+        n = min(self.n, len(self._a))
+        a = self._a[:n]
+        wall, cpu, runq = a[:, 7], a[:, 8], a[:, 9]
+        ok = np.isfinite(wall) & np.isfinite(cpu) & np.isfinite(runq)
+        if not ok.any():
+            return {"wall_ms": None}
+        wall, cpu, runq = wall[ok], cpu[ok], runq[ok]
+        blocked = np.maximum(wall - cpu - runq, 0.0)
+        slow = np.argsort(wall)[-max(1, len(wall) // 100):]  # the slowest 1 % of ticks, at least one
+        p99 = lambda x: round(float(np.percentile(x, 99)), 4)  # noqa: E731
+        mean = lambda x: round(float(x[slow].mean()), 4)  # noqa: E731
+        return {"wall_ms": p99(wall), "on_cpu_ms": p99(cpu), "runnable_ms": p99(runq), "blocked_ms": p99(blocked),
+                "slowest_1pct_mean_ms": {"wall": mean(wall), "on_cpu": mean(cpu), "runnable": mean(runq),
+                                         "blocked": mean(blocked)}}
 
     def overrun(self, lateness: float) -> None:
         self.overruns += 1
@@ -55,7 +100,8 @@ class TickStats:
         return {"ticks": self.n, "overruns": self.overruns, "lateness_ms": late,
                 "observe_ms": pct(self._col(1), 1e3), "inference_ms": pct(self._col(2), 1e3),
                 "send_ms": pct(self._col(3), 1e3), "sensor_to_command_ms": pct(self._col(4)),
-                "input_age_ms": {"joint_state": pct(self._col(5)), "imu": pct(self._col(6))}}
+                "input_age_ms": {"joint_state": pct(self._col(5)), "imu": pct(self._col(6))},
+                "late_wakes": self.lateness_causes(), "tick_work": self.work_causes()}
 
     def histogram_png(self, path: str, simulated: bool = False) -> str:
         """The wake-up lateness histogram; on a simulated clock (lockstep) a note instead, since a tick

@@ -100,8 +100,9 @@ def test_a_dead_emulator_ends_the_run_at_once_non_zero_naming_it(tmp_path) -> No
     try:
         with open_session(connect=[teleop]) as op:
             _wait(op, lambda s: s["state"] == "STAND", 60, "STAND")
-        children = subprocess.run(["pgrep", "-P", str(run.pid)], capture_output=True, text=True).stdout.split()
-        assert len(children) == 1, children
+        children = subprocess.run(["pgrep", "-P", str(run.pid), "-f", "sim_hw.cli"], capture_output=True,
+                                  text=True).stdout.split()
+        assert len(children) == 1, children  # the emulator (the flight recorder's process is the other child)
         os.kill(int(children[0]), signal.SIGKILL)
         t0 = time.monotonic()
         _, err = run.communicate(timeout=30)

@@ -166,8 +166,11 @@ def test_record_tick_is_cheap(tmp_path: Path) -> None:
 
 
 def test_a_sigkilled_runtime_leaves_a_recording_the_standard_reader_reads_after_recovery(tmp_path):
-    """SIGKILL ``guidewalk-run`` mid-run: the torn flight.mcap is unreadable to the standard reader; the next
-    start in the same run folder recovers it, and it holds the ticks up to within a second of the kill."""
+    """SIGKILL ``guidewalk-run`` and its recorder's process mid-run (a killed runtime alone leaves a finished
+    file: its recorder finishes it, tests/runtime/test_recorder_process.py): the torn flight.mcap is
+    unreadable to the standard reader; the next start in the same run folder recovers it, and it holds the
+    ticks up to within a second of the kill."""
+    import os
     import signal
     import subprocess
     import sys
@@ -191,6 +194,12 @@ def test_a_sigkilled_runtime_leaves_a_recording_the_standard_reader_reads_after_
     while not (flight.exists() and flight.stat().st_size > 300_000):  # a few seconds of ticks (about 2 KB each)
         assert time.monotonic() < deadline and run.poll() is None, "the run did not record"
         time.sleep(0.2)
+    from pathlib import Path
+
+    recorder = [int(c) for t in Path(f"/proc/{run.pid}/task").iterdir() for c in (t / "children").read_text().split()
+                if b"runtime.recorder_process" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    assert len(recorder) == 1
+    os.kill(recorder[0], signal.SIGKILL)  # first: once the runtime is gone, it would finish the file
     run.send_signal(signal.SIGKILL)
     t_kill = time.time()
     run.wait(timeout=10)

@@ -127,13 +127,15 @@ def test_a_dead_answer_thread_is_restarted_and_shows_in_health(srv: Server, wait
     calls = {"n": 0}
     original = srv.server._serve_once
 
-    def dies_once(pending):
+    def dies_once(role, pending):
         calls["n"] += 1
         if calls["n"] == 1:
-            raise SystemExit("simulated death of the answer thread")  # not an Exception: the thread ends
-        return original(pending)
+            raise SystemExit("simulated death of an answer thread")  # not an Exception: the thread ends
+        return original(role, pending)
 
     srv.server._serve_once = dies_once  # type: ignore[method-assign]
+    # the threads wait inside recv(): a request brings the observer's back, and its next step dies
+    assert srv.ask(c, {"op": "status", "client": "o", "seq": 1}, role="observer")["accepted"]
     wait_for(lambda: srv.server.health()["restarts"] == 1, 5.0, "the restart")
     assert srv.events and srv.events[0][0] == "teleop_restarted"
     assert srv.ask(c, _estop(), role="estop")["accepted"]
@@ -170,3 +172,24 @@ def test_a_burst_of_2000_requests_from_4_sessions_does_not_hold_up_an_estop(srv:
     assert latency_ms < 200.0, f"e-stop answered {latency_ms:.1f} ms after it was sent, during a {burst_s:.2f} s burst"
     assert any(r.op == "estop" for r in srv.handled)
     assert srv.server.health()["serving"]
+
+
+def _cpu_ms(thread: threading.Thread) -> float:
+    """A thread's time on a CPU so far, by the kernel's accounting."""
+    with open(f"/proc/self/task/{thread.native_id}/schedstat") as f:
+        return int(f.read().split()[0]) / 1e6
+
+
+def test_an_idle_server_runs_no_python_and_still_answers_at_once(srv: Server) -> None:
+    c = srv.client()
+    assert srv.ask(c, {"op": "status", "client": "o", "seq": 1}, role="observer")["accepted"]
+    answer = [t for t in threading.enumerate() if t.name.startswith("teleop-") and t.name != "teleop-status"]
+    assert sorted(t.name for t in answer) == ["teleop-estop", "teleop-observer", "teleop-operator"]
+    before = {t.name: _cpu_ms(t) for t in answer}
+    time.sleep(1.0)
+    used = {t.name: _cpu_ms(t) - before[t.name] for t in answer}
+    # each waits inside zenoh's recv(), without the GIL: a 1 kHz poll would spend tens of ms a second here
+    assert all(ms < 2.0 for ms in used.values()), used
+    t0 = time.monotonic()
+    assert srv.ask(c, _estop(), role="estop")["accepted"]
+    assert time.monotonic() - t0 < 1.0 and [r.op for r in srv.handled] == ["estop"]

@@ -1,0 +1,40 @@
+"""Where a thread's time went, by the kernel's own accounting (``/proc/thread-self/schedstat``).
+
+Three parts: on a CPU, runnable but waiting for one (the scheduler's share of lateness: other work on
+the core), and the rest, asleep (a timer, I/O, or a lock: in this process, the GIL). A tick that woke
+late with little run-queue time waited for the GIL or its timer, not for a core; a tick's work that
+took longer than its CPU and run-queue time was blocked (the GIL, or the send's I/O). One ``pread`` of
+a procfs file, ~3 us: cheap enough for every tick.
+"""
+from __future__ import annotations
+
+import os
+
+
+class ThreadSchedStat:
+    """Construct it in the thread to be measured: ``/proc/thread-self`` names the opening thread."""
+
+    def __init__(self) -> None:
+        try:
+            self._fd: int | None = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        except OSError:  # not Linux, or no schedstats: the figures are then missing, nothing else
+            self._fd = None
+
+    @property
+    def available(self) -> bool:
+        return self._fd is not None
+
+    def read(self) -> tuple[int, int] | None:
+        """(ns on a CPU, ns runnable and waiting for one) since the thread began; None if unavailable."""
+        if self._fd is None:
+            return None
+        try:
+            on_cpu, waiting, _ = os.pread(self._fd, 128, 0).split()
+            return int(on_cpu), int(waiting)
+        except (OSError, ValueError):
+            return None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
