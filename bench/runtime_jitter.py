@@ -8,7 +8,7 @@ With ``--odometry lidar`` it runs the full exteroception path twice, the LiDAR c
 runtime process and in its own process (the default), and prints both with their p99 ratio.
 With ``--bus all`` it runs once per joint bus (zenoh, CAN over socketcand + zenoh, the Leju hardware node
 over DDS) and prints each one's sensor-to-command latency beside the others.
-With ``--without-rt`` a config's real-time settings (``rt_priority``, ``cpu_affinity``) are taken out for a
+With ``--without-rt`` a config's real-time settings (``rt_priority``, ``cpu_affinity``, ``runtime_cpus``) are taken out for a
 second run, printed beside the first. Each run prints what its late wakes waited for (a core, or the
 GIL and the timer: ``runtime.sched_stats``) and the machine's CPU use during it (/proc/stat).
 Run: python bench/runtime_jitter.py [--seconds 60] [--odometry lidar] [--bus all] [--without-rt]
@@ -81,7 +81,7 @@ def cpu_use(before: list[int], after: list[int]) -> dict:
 def without_rt(config: Path | None, out: Path) -> Path:
     """The config with its real-time settings taken out (a second run's, beside the first)."""
     cfg = json.loads(config.read_text()) if config is not None else {}
-    cfg = {k: v for k, v in cfg.items() if k not in ("rt_priority", "cpu_affinity")}
+    cfg = {k: v for k, v in cfg.items() if k not in ("rt_priority", "cpu_affinity", "runtime_cpus")}
     out.mkdir(parents=True, exist_ok=True)
     path = out / "config-without-rt.json"
     path.write_text(json.dumps(cfg))
@@ -101,7 +101,7 @@ def main() -> None:
                    help="desktop: the shared-desktop watchdog slack (the CAN motors' 100 ms timeout trips on 2 busy cores); "
                         "default robot, or desktop with --quick (a code-path check on whatever box runs it)")
     p.add_argument("--without-rt", action="store_true",
-                   help="run a second time with the config's rt_priority and cpu_affinity taken out, beside the first")
+                   help="run a second time with the config's rt_priority, cpu_affinity and runtime_cpus taken out, beside the first")
     p.add_argument("--hog", type=int, default=None, metavar="CPU",
                    help="run a busy process pinned to this CPU during the run (other work on the robot computer)")
     args = p.parse_args()

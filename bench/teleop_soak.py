@@ -65,7 +65,8 @@ class Operator:
 
     def ask(self, role: str, body: dict, timeout_s: float = 3.0) -> dict:
         self.seq += 1
-        msg = wire.JsonMsg(wire.MsgType.TELEOP_REQ, {"client": "soak", "seq": self.seq, **body})
+        # one client name per role: the server's per-client interval would refuse a goal right after a status
+        msg = wire.JsonMsg(wire.MsgType.TELEOP_REQ, {"client": f"soak-{role}", "seq": self.seq, **body})
         return query(self.session, role_key(PREFIX, role), wire.encode(msg, self.seq), timeout_s)
 
     def status(self) -> dict | None:
@@ -90,7 +91,7 @@ def corners(x0: float, y0: float, yaw0: float) -> list[tuple[float, float, float
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, default=30.0)
-    p.add_argument("--quick", action="store_true", help="50 s: one goal, the code path")
+    p.add_argument("--quick", action="store_true", help="50 s: one goal, growth from 20 s: the code path")
     p.add_argument("--scene", default="flat")
     p.add_argument("--config", type=Path, default=None, help="runtime config JSON")
     p.add_argument("--out", type=Path, default=Path("runs/bench_soak"))
@@ -126,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                         walking = False
                         d = st.get("goal_distance_m")
                         goals[-1].update(ended_s=round(now, 1), distance_m=d)
-                    free = now - stand_since > 1.0 and now < duration - 25.0
+                    free = now - stand_since > 1.0 and now < duration - 25.0 and not (args.quick and goals)
                     if free and (not goals or "ended_s" in goals[-1]):
                         if not route:
                             route = corners(*st["pose"])
@@ -135,10 +136,10 @@ def main(argv: list[str] | None = None) -> int:
                             rep = op.ask("operator", {"op": "goal", "x": x, "y": y, "yaw": yaw})
                         except (TimeoutError, wire.WireError) as e:
                             rep = {"accepted": False, "reason": f"no answer: {e}"}
+                        if not rep.get("accepted"):
+                            print(f"\ngoal refused: {rep.get('reason')}", flush=True)
                         goals.append({"sent_s": round(now, 1), "goal": [round(x, 3), round(y, 3), round(yaw, 3)],
                                       "accepted": rep.get("accepted"), "reason": rep.get("reason")})
-                        if args.quick:
-                            route = route[:1]
                 elif st["state"] == "DAMP":
                     walking = False
             rss = samples[-1]["rss_mb"]
@@ -155,11 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     if not summary_path.exists():
         sys.exit(f"guidewalk-run ended without a summary: {err[-2000:]}")
     s = json.loads(summary_path.read_text())
-    out = figures(samples, goals, s)
+    warm_up = 20.0 if args.quick else WARM_UP_S
+    out = figures(samples, goals, s, warm_up)
     (args.out / "soak.json").write_text(json.dumps({**out, "samples": samples, "goals_detail": goals}, indent=1))
-    plot(samples, goals, args.out / "soak.png")
+    plot(samples, goals, args.out / "soak.png", warm_up)
     g = out["goals"]
-    print(f"RSS after {WARM_UP_S:g} s: {out['rss_at_warm_up_mb']} MB -> end {out['rss_end_mb']} MB "
+    print(f"RSS after {warm_up:g} s: {out['rss_at_warm_up_mb']} MB -> end {out['rss_end_mb']} MB "
           f"(growth {out['rss_growth_mb']} MB, max {out['rss_max_mb']} MB; goal: growth < 5 MB); "
           f"recorder process growth {out['recorder_rss_growth_mb']} MB")
     print(f"goals sent {g['sent']}, reached {g['reached']}, ended out of reach {g['not_reached']}; faults {s['faults']}; "
@@ -169,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def figures(samples: list[dict], goals: list[dict], s: dict) -> dict:
+def figures(samples: list[dict], goals: list[dict], s: dict, warm_up: float) -> dict:
     def at(key: str, t: float) -> float | None:
         vals = [x[key] for x in samples if x["t"] >= t and x[key] is not None]
         return vals[0] if vals else None
@@ -179,12 +181,12 @@ def figures(samples: list[dict], goals: list[dict], s: dict) -> dict:
         return vals[-1] if vals else None
 
     def growth(key: str) -> float | None:
-        a, b = at(key, WARM_UP_S), last(key)
+        a, b = at(key, warm_up), last(key)
         return None if a is None or b is None else round(b - a, 2)
 
     reached = [g for g in goals if g.get("distance_m") is not None and g["distance_m"] < 0.35]
     ended = [g for g in goals if "ended_s" in g]
-    return {"seconds": samples[-1]["t"] if samples else 0, "rss_at_warm_up_mb": at("rss_mb", WARM_UP_S),
+    return {"seconds": samples[-1]["t"] if samples else 0, "warm_up_s": warm_up, "rss_at_warm_up_mb": at("rss_mb", warm_up),
             "rss_end_mb": last("rss_mb"), "rss_growth_mb": growth("rss_mb"),
             "rss_max_mb": max((x["rss_mb"] for x in samples if x["rss_mb"]), default=None),
             "recorder_rss_growth_mb": growth("recorder_rss_mb"),
@@ -193,7 +195,7 @@ def figures(samples: list[dict], goals: list[dict], s: dict) -> dict:
             "stop_reason": s["stop_reason"], "recorder": s.get("recorder")}
 
 
-def plot(samples: list[dict], goals: list[dict], path: Path) -> None:
+def plot(samples: list[dict], goals: list[dict], path: Path, warm_up: float) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -206,7 +208,7 @@ def plot(samples: list[dict], goals: list[dict], path: Path) -> None:
         ax.plot(*zip(*rec), label="flight recorder process")
     for g in goals:
         ax.axvline(g["sent_s"], color="0.85", lw=0.6, zorder=0)
-    ax.axvline(WARM_UP_S, color="#c0392b", ls="--", lw=0.8, label=f"growth counted from {WARM_UP_S:g} s")
+    ax.axvline(warm_up, color="#c0392b", ls="--", lw=0.8, label=f"growth counted from {warm_up:g} s")
     ax.set_xlabel("time [s] (grey: a goal sent over teleop)")
     ax.set_ylabel("resident memory [MB]")
     ax.set_title(f"soak: {len(goals)} teleop goals")

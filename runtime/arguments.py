@@ -141,7 +141,9 @@ def service_unit(args: argparse.Namespace, cfg: RuntimeConfig) -> str:
     # the control thread asks for its own SCHED_FIFO priority (rt_priority) with the unit's CAP_SYS_NICE:
     # a process-wide FIFO would put every thread (zenoh, recorder, teleop) at the control loop's priority
     config = args.config.resolve() if args.config else Path("/etc/guidewalk/runtime.json")
-    affinity = " ".join(map(str, cfg.cpu_affinity)) if cfg.cpu_affinity else None
+    # the unit's CPUAffinity is the process's and its children's: with runtime_cpus the runtime places its
+    # threads and children itself, so the unit leaves them every CPU
+    affinity = " ".join(map(str, cfg.cpu_affinity)) if cfg.cpu_affinity and cfg.runtime_cpus is None else None
     guard = ["guidewalk-guard.service"] if cfg.io.joint_bus == "leju" else None  # the node holds a dead runtime's command
     return render_unit(exec_start=f"{sys.executable} -m runtime.cli --config {config} --out %S/guidewalk/run --no-status",
                        user=SERVICE_USER, fifo_priority=None, cpu_affinity=affinity, wants=guard)

@@ -105,6 +105,10 @@ class RuntimeConfig:
     # damps: 12 ms at 250 Hz on the robot, where a healthy bus never drops three replies in a row
     can_max_missed: int = 3
     cpu_affinity: list[int] | None = None
+    # the CPUs of every other thread of the runtime's process (zenoh's, teleop, depth, the supervisor), its
+    # child processes moved off them: on the control thread's CPU a GIL holder is never preempted by work
+    # elsewhere on the machine (docs/realtime.md). None: left where the scheduler puts them
+    runtime_cpus: list[int] | None = None
     # a thread that wants the GIL waits up to this for a busy holder (CPython's default is 5 ms, a
     # quarter of a tick): it bounds what the teleop, recorder and subscriber threads cost the control
     # thread and what an e-stop waits behind them (docs/realtime.md)
@@ -123,8 +127,10 @@ class RuntimeConfig:
         check_ranges(self)
         if not self.spin_us < 1e6 / self.rate_hz:
             raise ValueError(f"spin_us {self.spin_us:g} must be shorter than one tick ({1e6 / self.rate_hz:g} us)")
-        if self.cpu_affinity is not None and (not self.cpu_affinity or len(set(self.cpu_affinity)) != len(self.cpu_affinity)):
-            raise ValueError("cpu_affinity must be null or a non-empty list of distinct CPU numbers")
+        for name in ("cpu_affinity", "runtime_cpus"):
+            cpus = getattr(self, name)
+            if cpus is not None and (not cpus or len(set(cpus)) != len(cpus)):
+                raise ValueError(f"{name} must be null or a non-empty list of distinct CPU numbers")
         for f in fields(self.watchdogs):
             w: InputWatchdog = getattr(self.watchdogs, f.name)
             allowed = WATCHDOG_ACTIONS.get(f.name, ("stop_walking", "damp"))
@@ -146,7 +152,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "goal_tolerance_m": (0.1, 2.0), "goal_heading_tolerance_rad": (0.05, math.pi),
     "default_time_budget_s": (1.0, 600.0), "extra_time_budget_s": (0.0, 120.0), "budget_grace_s": (0.0, 60.0),
     "halt_speed_m_s": (0.01, 1.0), "halt_turn_rad_s": (0.01, 1.0), "halt_window_s": (0.1, 2.0), "halt_s": (0.0, 10.0),
-    "torch_threads": (1, 64), "rt_priority": (1, 99), "can_rate_hz": (10.0, 1000.0), "can_max_missed": (2, 250), "cpu_affinity[]": (0, 1023),
+    "torch_threads": (1, 64), "rt_priority": (1, 99), "can_rate_hz": (10.0, 1000.0), "can_max_missed": (2, 250), "cpu_affinity[]": (0, 1023), "runtime_cpus[]": (0, 1023),
     "gil_switch_interval_ms": (0.05, 5.0),
     "safety.max_tilt_rad": (0.1, 1.5), "safety.min_base_height_m": (0.1, 1.2),
     "safety.max_target_rate_rad_s": (0.5, 30.0), "safety.joint_limit_margin_rad": (0.0, 0.2),

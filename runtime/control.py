@@ -194,6 +194,11 @@ class ControlLoop:
         self._send_damping("stopped")
 
     @property
+    def native_id(self) -> int | None:
+        """The control thread's kernel id (None before start)."""
+        return None if self._thread is None else self._thread.native_id
+
+    @property
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 

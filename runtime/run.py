@@ -26,6 +26,7 @@ from runtime.clock import Clock, ClockStopped, SimClock, WallClock
 from runtime.config import RuntimeConfig, config_dict
 from runtime.control import ControlLoop, default_goal_budget, freeze_startup_heap
 from runtime.goals import Goal
+from runtime.gc_watch import GcWatch
 from runtime.state_machine import Mode
 
 log = logging.getLogger("guidewalk")
@@ -68,6 +69,8 @@ class Run:
         self.extero_final: dict | None = None  # the exteroception score, taken before the shutdown damp
         self.emulator_final: dict | None = None
         self.goal_budget_s: float | None = None  # the --goal's time budget, once it is set
+        self.thread_pinning: dict | None = None  # runtime_cpus, as applied
+        self.gc_watch: GcWatch | None = None
         self.operator_damped = False  # an operator's e-stop or damp: the sim run then holds the latch as the robot does
         self.teleop = None
         # set as the run opens its parts (main): the links, the sources, the recorder and the loop
@@ -111,6 +114,7 @@ class Run:
             bus, imu, extero, pose_src, parts, keys = self.open_robot(policy)
             self.teleop_session = self.open_teleop_session()
         freeze_startup_heap()
+        self.gc_watch = GcWatch()  # what the collector costs from here on (it holds the GIL throughout)
         try:
             for part in parts:
                 part.start()
@@ -131,6 +135,7 @@ class Run:
             self.clock.attach()  # the supervisor acts on the clock's time too (it paces itself by it)
             try:
                 loop.start()
+                self.pin_runtime_threads(loop)
                 self.notifier.ready()
                 self.t0 = self.clock.now()  # --duration and the trajectory clock count from arming
                 loop.request("stand", "boot")
@@ -153,6 +158,18 @@ class Run:
             self.notifier.close()
             self.teleop_session.close()
             self.close_io(parts)
+
+    def pin_runtime_threads(self, loop: ControlLoop) -> None:
+        """``RuntimeConfig.runtime_cpus``: the process's other threads onto those CPUs, its children off them."""
+        cpus = self.cfg.runtime_cpus
+        if cpus is None:
+            return
+        from runtime.systemd import pin_runtime_threads
+
+        self.thread_pinning = pin_runtime_threads(cpus, keep={loop.native_id})
+        self.event("runtime_threads", self.thread_pinning)
+        if self.thread_pinning["errors"]:
+            log.warning("runtime_cpus %s not applied everywhere: %s", cpus, self.thread_pinning["errors"])
 
     def open_recorder(self):
         """The flight recorder's process (``runtime.recorder_process``), serving the Foxglove view of
@@ -454,6 +471,8 @@ class Run:
                    "scene": self.args.scene if sim else None, "scene_params": self.scene_params if sim else None,
                    "seed": self.args.seed, "rig": self.args.rig if sim else None,
                    "command_latency_ms": self.args.latency_ms if sim else None, "realtime": loop.rt_report,
+                   "runtime_threads": self.thread_pinning,
+                   "gc": None if self.gc_watch is None else self.gc_watch.report(),
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
                    "foxglove": self.recorder.view_stats,
                    "exteroception": self.extero_final, "joint_bus": bus_report(loop.bus),

@@ -9,6 +9,7 @@ a procfs file, ~3 us: cheap enough for every tick.
 from __future__ import annotations
 
 import os
+import time
 
 
 class ThreadSchedStat:
@@ -25,12 +26,16 @@ class ThreadSchedStat:
         return self._fd is not None
 
     def read(self) -> tuple[int, int] | None:
-        """(ns on a CPU, ns runnable and waiting for one) since the thread began; None if unavailable."""
+        """(ns on a CPU, ns runnable and waiting for one) since the thread began; None if unavailable.
+
+        The CPU time is ``CLOCK_THREAD_CPUTIME_ID``'s: schedstat's own first field moves only at the
+        scheduler's ticks and switches, so a thread that runs without a switch would read 0 there. The
+        wait is schedstat's, brought up to date each time the thread gets a CPU."""
         if self._fd is None:
             return None
         try:
-            on_cpu, waiting, _ = os.pread(self._fd, 128, 0).split()
-            return int(on_cpu), int(waiting)
+            _, waiting, _ = os.pread(self._fd, 128, 0).split()
+            return time.thread_time_ns(), int(waiting)
         except (OSError, ValueError):
             return None
 

@@ -226,3 +226,56 @@ def request_realtime(priority: int | None, cpus: list[int] | None) -> dict:
         except (OSError, ValueError, TypeError, OverflowError, AttributeError) as e:
             report["errors"].append(f"sched_setaffinity({cpus}): {e!r}")
     return report
+
+
+def _tasks(pid: int | str = "self") -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return []
+
+
+def _descendants(pid: int | str = "self") -> list[int]:
+    """Children, their children and so on (the emulator's render worker is the runtime's grandchild)."""
+    out = []
+    for tid in _tasks(pid):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                children = [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+        for c in children:
+            out += [c, *_descendants(c)]
+    return out
+
+
+def pin_runtime_threads(cpus: list[int], keep: set[int]) -> dict:
+    """Every thread of this process but ``keep`` (native ids: the control thread keeps its own CPU) onto
+    ``cpus``, and this process's descendants (the recorder, perception and emulator processes) off them
+    when other CPUs are left; never raises.
+
+    Why: a thread holding the GIL that work elsewhere on the machine preempts holds up the control
+    thread for that work's time slice (docs/realtime.md). On the control thread's CPU it only runs while
+    the control thread sleeps, and gives the GIL back within the switch interval when it wakes.
+    Threads started later inherit their creator's CPUs. Linux applies affinity per thread, so every
+    thread is set by its id.
+    """
+    report: dict = {"cpus": list(cpus), "threads_pinned": 0, "children_moved": [], "errors": []}
+    elsewhere = sorted(set(range(os.cpu_count() or 1)) - set(cpus))
+    for tid in _tasks():
+        if tid in keep:
+            continue
+        try:
+            os.sched_setaffinity(tid, cpus)
+            report["threads_pinned"] += 1
+        except OSError as e:
+            report["errors"].append(f"thread {tid}: {e.strerror}")
+    if elsewhere:
+        for child in _descendants():
+            try:
+                for tid in _tasks(child):
+                    os.sched_setaffinity(tid, elsewhere)
+                report["children_moved"].append(child)
+            except OSError as e:
+                report["errors"].append(f"child {child}: {e.strerror}")
+    return report

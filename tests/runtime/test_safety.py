@@ -100,6 +100,8 @@ UNSAFE = [  # each of these used to be accepted, or ended in a traceback
     ({"rt_priority": 1000}, r"rt_priority = 1000 is outside \[1, 99\]"),
     ({"cpu_affinity": [-1, 99999]}, r"cpu_affinity = -1 is outside \[0, 1023\]"),
     ({"cpu_affinity": []}, r"cpu_affinity must be null or a non-empty list"),
+    ({"runtime_cpus": [1, 1]}, r"runtime_cpus must be null or a non-empty list of distinct"),
+    ({"runtime_cpus": [5000]}, r"runtime_cpus = 5000 is outside \[0, 1023\]"),
     ({"watchdogs": {"joint_state": {"max_age_ms": 1e7, "action": "hold"}}}, r"watchdogs.joint_state.max_age_ms"),
     ({"watchdogs": {"joint_state": {"max_age_ms": 50, "action": "hold"}}}, r"watchdogs.joint_state.action must be one of \['damp'\]"),
     ({"watchdogs": {"imu": {"max_age_ms": 1e7, "action": "damp"}}}, r"watchdogs.imu.max_age_ms = 10000000.0 is outside \[1, 500\]"),
