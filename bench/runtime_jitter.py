@@ -157,6 +157,9 @@ def main() -> None:
             print(f"{label}late wakes (> {why['threshold_ms']} ms): {why['count']}, waiting for a CPU {why['waiting_for_a_cpu_ms']} ms, "
                   f"for the GIL or the timer {why['waiting_for_the_gil_or_timer_ms']} ms (mostly CPU: {why['mostly_cpu']}, "
                   f"mostly GIL/timer: {why['mostly_gil_or_timer']})")
+        if why.get("threads_that_ran"):  # a config with trace_late_wakes: who ran before each late wake
+            print(f"{label}threads that ran most before the late wakes: " + ", ".join(
+                f"{name} ({v['late_wakes']} wakes, {v['ran_ms']:.1f} ms)" for name, v in list(why["threads_that_ran"].items())[:6]))
         if work.get("wall_ms") is not None:
             print(f"{label}tick work p99 ms: wall {work['wall_ms']}  on a CPU {work['on_cpu_ms']}  runnable {work['runnable_ms']}  "
                   f"blocked (GIL or I/O) {work['blocked_ms']}")

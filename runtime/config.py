@@ -113,6 +113,9 @@ class RuntimeConfig:
     # quarter of a tick): it bounds what the teleop, recorder and subscriber threads cost the control
     # thread and what an e-stop waits behind them (docs/realtime.md)
     gil_switch_interval_ms: float = 1.0
+    # name the threads that ran before each late wake (summary.json late_wakes.threads_that_ran): a
+    # diagnostic, ~50 us of the control thread's time a tick
+    trace_late_wakes: bool = False
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     watchdogs: WatchdogConfig = field(default_factory=WatchdogConfig)
     teleop: TeleopConfig = field(default_factory=TeleopConfig)

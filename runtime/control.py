@@ -36,7 +36,7 @@ from runtime.latch import LatchFile
 from runtime.policy_runner import PolicyRunner
 from runtime.safety import SafetyLayer, check_watchdogs
 from runtime.state_machine import Mode, StateMachine
-from runtime.sched_stats import ThreadSchedStat
+from runtime.sched_stats import ThreadsCpu, ThreadSchedStat
 from runtime.timing import LATE_WAKE_MS, TickStats
 
 log = logging.getLogger(__name__)
@@ -213,6 +213,9 @@ class ControlLoop:
         clock = self.clock
         sched = ThreadSchedStat()  # what each late wake and each tick's work waited for (runtime.sched_stats)
         before = sched.read()
+        threads = ThreadsCpu() if self.cfg.trace_late_wakes else None  # who ran while it waited
+        ran_since = threads.snapshot() if threads is not None else None
+        me = threading.get_native_id()
         deadline = clock.now() + period
         try:
             while not self._stop.is_set():
@@ -224,12 +227,16 @@ class ControlLoop:
                 lateness = wake - deadline
                 if lateness * 1e3 > LATE_WAKE_MS and woke is not None and before is not None:
                     self.stats.late_wake(lateness * 1e3, (woke[1] - before[1]) / 1e6)
+                    if threads is not None:
+                        self._trace_late_wake(threads, ran_since, me)
                 late = lateness * 1e3 > self.cfg.safety.overrun_ms
                 if late:  # woke too late to act on fresh data: hold the last targets
                     self._overrun(lateness)
                 else:
                     self._tick(wake, lateness)
                 before = sched.read()
+                if threads is not None:
+                    ran_since = threads.snapshot()
                 if not late and woke is not None and before is not None:
                     self.stats.work_split((time.perf_counter() - work_t0) * 1e3, (before[0] - woke[0]) / 1e6,
                                           (before[1] - woke[1]) / 1e6)
@@ -249,7 +256,23 @@ class ControlLoop:
             self.state.mode, self.state.reason = Mode.DAMP.value, "control loop crashed"
         finally:
             sched.close()
+            if threads is not None:
+                threads.close()
             clock.detach()
+
+    def _trace_late_wake(self, threads: ThreadsCpu, since: dict[int, int], me: int) -> None:
+        """The threads that ran most since the last tick ended, by name (a GIL holder through the wait is
+        among them); zenoh's and torch's native threads by their kernel name."""
+        names = {t.native_id: t.name for t in threading.enumerate()}
+        for tid, ms in ThreadsCpu.ran(since, threads.snapshot(), skip=me):
+            name = names.get(tid)
+            if name is None:
+                try:
+                    with open(f"/proc/self/task/{tid}/comm") as f:
+                        name = f"native {f.read().strip()}"
+                except OSError:
+                    name = f"native {tid}"
+            self.stats.late_wake_thread(name, ms)
 
     def _heartbeat(self, on_time: bool) -> None:
         """The tick's liveness beside its command, for a bus that carries one (Leju's: ``guidewalk-guard``

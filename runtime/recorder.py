@@ -114,12 +114,8 @@ class FlightRecorder:
         ``perception`` (the policy's ``height_scan`` and ``depth`` arrays) is copied as arrays, not
         JSON, and goes only to the Foxglove topics, every ``perception_every``-th tick.
         """
-        images = None
-        if perception and self._stats["ticks"] % self.perception_every == 0:
-            try:
-                images = {k: np.array(v, dtype=np.float32) for k, v in perception.items() if v is not None}
-            except (TypeError, ValueError):
-                self._stats["unserialisable"] += 1
+        images, bad = thinned_images(perception, self._stats["ticks"], self.perception_every)
+        self._stats["unserialisable"] += bad
         self._record("tick", fields, images)
 
     def record_event(self, kind: str, **fields: Any) -> None:
@@ -273,6 +269,17 @@ class FlightRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def thinned_images(perception: dict[str, np.ndarray] | None, tick: int, every: int) -> tuple[dict | None, bool]:
+    """The tick's perception arrays as float32 copies on every ``every``-th tick, else None; and whether
+    they could not be converted (counted as unserialisable by the caller)."""
+    if not perception or tick % every:
+        return None, False
+    try:
+        return {k: np.array(v, dtype=np.float32) for k, v in perception.items() if v is not None}, False
+    except (TypeError, ValueError):
+        return None, True
 
 
 def _open_mcap(stream: Any) -> tuple[Writer, dict[str, int]]:

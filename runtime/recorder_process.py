@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.recorder import thinned_images
 from runtime.shm_ring import ShmRing, ring_dir
 
 log = logging.getLogger(__name__)
@@ -90,12 +91,8 @@ class RecorderProcess:
     def record_tick(self, perception: dict[str, np.ndarray] | None = None, **fields: Any) -> None:
         """Like ``FlightRecorder.record_tick``: cheap, never raises; the policy's height scan and depth
         ride along every ``perception_every``-th tick."""
-        images = None
-        if perception and self._counts["ticks"] % self.perception_every == 0:
-            try:
-                images = {k: np.asarray(v, dtype=np.float32) for k, v in perception.items() if v is not None}
-            except (TypeError, ValueError):
-                self._counts["unserialisable"] += 1
+        images, bad = thinned_images(perception, self._counts["ticks"], self.perception_every)
+        self._counts["unserialisable"] += bad
         self._counts["ticks"] += 1
         self._put("tick", fields, images)
 

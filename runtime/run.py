@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import logging
 import signal
 import sys
@@ -28,6 +29,7 @@ from runtime.control import ControlLoop, default_goal_budget, freeze_startup_hea
 from runtime.goals import Goal
 from runtime.gc_watch import GcWatch
 from runtime.state_machine import Mode
+from runtime.trajectory import TrajectoryLog
 
 log = logging.getLogger("guidewalk")
 
@@ -59,8 +61,9 @@ class Run:
 
     def __init__(self, args: argparse.Namespace, cfg: RuntimeConfig):
         self.args, self.cfg = args, cfg
-        self.events: list[dict] = []
-        self.trajectory: list[tuple[float, float, float, float]] = []
+        # bounded, as a service runs for days: events.json keeps the last of them, flight.mcap every one
+        self.events: collections.deque[dict] = collections.deque(maxlen=10_000)
+        self.trajectory = TrajectoryLog()
         self.clock: Clock = SimClock() if args.rig == "lockstep" else WallClock()
         self.lockstep = None  # the lockstep driver (--rig lockstep)
         self.t0 = self.clock.now()
@@ -358,7 +361,7 @@ class Run:
             if truth is not None:
                 from drivers.kinematics import quat_gravity_yaw
 
-                self.trajectory.append((now - self.t0, float(truth[1][0]), float(truth[1][1]), quat_gravity_yaw(truth[2])[1]))
+                self.trajectory.append(now - self.t0, float(truth[1][0]), float(truth[1][1]), quat_gravity_yaw(truth[2])[1])
             if st.mode == Mode.STAND.value:
                 stand_since = stand_since or now
                 if not harness_released and self.link is None:
@@ -377,12 +380,12 @@ class Run:
             else:
                 stand_since = None
             self.pinger.tick(loop.alive and st.healthy)
-            if len(self.trajectory) % 10 == 0:
+            if self.trajectory.n % 10 == 0:
                 self.notifier.status(self.status_line(loop))
             if not args.no_status:
                 if sys.stdout.isatty():
                     print("\r" + self.status_line(loop), end="", flush=True)
-                elif len(self.trajectory) % 20 == 0:  # logs and pipes: one line every 2 s
+                elif self.trajectory.n % 20 == 0:  # logs and pipes: one line every 2 s
                     print(self.status_line(loop), flush=True)
             # the command line's goal ends the run once reached; a teleop goal never does (a service walks
             # goal after goal)
@@ -462,7 +465,7 @@ class Run:
         from runtime.run_folder import bus_report, path_length, write_run_folder
 
         st, sim = loop.state, self.args.sim
-        traj = np.array(self.trajectory) if self.trajectory else np.zeros((0, 4))
+        traj = self.trajectory.array()
         summary = {**loop.stats.summary(), "final_state": st.mode, "fell": st.fell, "goal_reached": st.goal_reached,
                    "time_to_goal_s": st.time_to_goal_s, "path_length_m": round(path_length(traj), 3),
                    "time_budget_s": None if self.goal_budget_s is None else round(self.goal_budget_s, 3),
@@ -482,6 +485,6 @@ class Run:
             from runtime.sim_scoring import min_obstacle_distance
 
             summary["min_obstacle_distance_m"] = min_obstacle_distance(scene, traj)
-        write_run_folder(self.args.out, summary, self.events, loop.stats, getattr(self.clock, "simulated", False),
+        write_run_folder(self.args.out, summary, list(self.events), loop.stats, getattr(self.clock, "simulated", False),
                          traj, scene, parse_goal(self.args.goal))
         print(f"run folder: {self.args.out} ({self.stop_reason})")

@@ -43,3 +43,41 @@ class ThreadSchedStat:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+class ThreadsCpu:
+    """Every thread of this process and its time on a CPU, to name the ones that ran while the control
+    thread waited (``RuntimeConfig.trace_late_wakes``): a thread that held the GIL through a late wake ran
+    in it. Each thread's schedstat stays open, so a snapshot is one ``pread`` per thread (~2 us each)."""
+
+    def __init__(self) -> None:
+        self._fds: dict[int, int] = {}
+
+    def snapshot(self) -> dict[int, int]:
+        """Thread id -> ns on a CPU so far (schedstat's, current as of each thread's last switch)."""
+        out = {}
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            return out
+        for tid in tids:
+            fd = self._fds.get(tid)
+            try:
+                if fd is None:
+                    fd = self._fds[tid] = os.open(f"/proc/self/task/{tid}/schedstat", os.O_RDONLY)
+                out[tid] = int(os.pread(fd, 128, 0).split()[0])
+            except (OSError, ValueError, IndexError):  # the thread ended
+                if fd is not None:
+                    os.close(self._fds.pop(tid))
+        return out
+
+    @staticmethod
+    def ran(before: dict[int, int], after: dict[int, int], skip: int, top: int = 3) -> list[tuple[int, float]]:
+        """The threads (but ``skip``) that ran most between two snapshots: (thread id, ms), largest first."""
+        used = [(tid, (ns - before.get(tid, ns)) / 1e6) for tid, ns in after.items() if tid != skip]
+        return sorted((u for u in used if u[1] > 0.0), key=lambda u: -u[1])[:top]
+
+    def close(self) -> None:
+        for fd in self._fds.values():
+            os.close(fd)
+        self._fds.clear()

@@ -16,6 +16,7 @@ class TickStats:
         self._a = np.full((capacity, 10), np.nan, dtype=np.float32)
         self._late = np.full((_LATE_CAP, 2), np.nan, dtype=np.float32)  # late wakes: lateness, run-queue wait (ms)
         self.late_wakes = 0
+        self.late_wake_threads: dict[str, list[float]] = {}  # name -> [late wakes it ran in, ms it ran]
         self.n = 0
         self.overruns = 0
         self.max_overrun_ms = 0.0
@@ -39,6 +40,12 @@ class TickStats:
         self._late[self.late_wakes % _LATE_CAP] = (lateness_ms, runnable_ms)
         self.late_wakes += 1
 
+    def late_wake_thread(self, name: str, ran_ms: float) -> None:
+        """A thread that ran before a late wake (``RuntimeConfig.trace_late_wakes``)."""
+        row = self.late_wake_threads.setdefault(name, [0, 0.0])
+        row[0] += 1
+        row[1] += ran_ms
+
     def lateness_causes(self) -> dict:
         """What the late wakes waited for: a core (run-queue time) or something else (the GIL, the timer)."""
         rows = self._late[:min(self.late_wakes, _LATE_CAP)]
@@ -48,7 +55,9 @@ class TickStats:
         return {"threshold_ms": LATE_WAKE_MS, "count": self.late_wakes,
                 "waiting_for_a_cpu_ms": round(float(runq.sum()), 3),
                 "waiting_for_the_gil_or_timer_ms": round(total - float(runq.sum()), 3),
-                "mostly_cpu": int((runq >= 0.5 * late).sum()), "mostly_gil_or_timer": int((runq < 0.5 * late).sum())}
+                "mostly_cpu": int((runq >= 0.5 * late).sum()), "mostly_gil_or_timer": int((runq < 0.5 * late).sum()),
+                "threads_that_ran": {name: {"late_wakes": k, "ran_ms": round(ms, 3)} for name, (k, ms) in
+                                     sorted(self.late_wake_threads.items(), key=lambda kv: -kv[1][1])} or None}
 
     def work_causes(self) -> dict:
         """The tick work's wall time (wake to the recorder's record) split into on a CPU, runnable, and

@@ -61,3 +61,29 @@ def test_late_wakes_and_slow_work_are_split_by_what_they_waited_for():
     assert work["slowest_1pct_mean_ms"]["blocked"] > 3.0 and work["on_cpu_ms"] == 0.9
     assert np.isclose(work["runnable_ms"], 0.05, atol=1e-4)
     assert stats.summary()["late_wakes"]["count"] == 3
+
+
+def test_the_thread_that_ran_is_named_first():
+    from runtime.sched_stats import ThreadsCpu
+
+    threads = ThreadsCpu()
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            pass
+
+    t = threading.Thread(target=spin, name="busy")
+    t.start()
+    time.sleep(0.05)
+    before = threads.snapshot()
+    time.sleep(0.1)  # this thread sleeps (and drops the GIL): the spinner runs
+    ran = ThreadsCpu.ran(before, threads.snapshot(), skip=threading.get_native_id())
+    stop.set()
+    t.join()
+    threads.close()
+    assert ran and ran[0][0] == t.native_id and ran[0][1] > 30.0, ran
+    stats = TickStats(capacity=10)
+    stats.late_wake(3.0, 0.0)
+    stats.late_wake_thread("busy", ran[0][1])
+    assert stats.lateness_causes()["threads_that_ran"]["busy"]["late_wakes"] == 1

@@ -281,7 +281,8 @@ def test_runtime_threads_go_onto_their_cpus_and_children_off_them() -> None:
 def test_with_runtime_cpus_the_unit_leaves_the_process_every_cpu(tmp_path: Path) -> None:
     cfg = tmp_path / "runtime.json"
     cfg.write_text('{"rt_priority": 80, "cpu_affinity": [2], "runtime_cpus": [2]}')
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "--config", str(cfg), "--print-service"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    assert not any(line.startswith("CPUAffinity") for line in proc.stdout.splitlines())  # the runtime places its own
+    from runtime.arguments import parse_args, service_unit
+    from runtime.config import load_config
+
+    unit = service_unit(parse_args(["--config", str(cfg), "--print-service"]), load_config(cfg))
+    assert not any(line.startswith("CPUAffinity") for line in unit.splitlines())  # the runtime places its own
