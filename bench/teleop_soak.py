@@ -177,7 +177,9 @@ def figures(samples: list[dict], goals: list[dict], s: dict, warm_up: float) -> 
         return vals[0] if vals else None
 
     def last(key: str) -> float | None:
-        vals = [x[key] for x in samples if x[key] is not None]
+        """The last sample while the runtime still answered: its shutdown (the run folder's plots) is not
+        the run's memory."""
+        vals = [x[key] for x in samples if x[key] is not None and x["state"] is not None]
         return vals[-1] if vals else None
 
     def growth(key: str) -> float | None:
@@ -188,7 +190,7 @@ def figures(samples: list[dict], goals: list[dict], s: dict, warm_up: float) -> 
     ended = [g for g in goals if "ended_s" in g]
     return {"seconds": samples[-1]["t"] if samples else 0, "warm_up_s": warm_up, "rss_at_warm_up_mb": at("rss_mb", warm_up),
             "rss_end_mb": last("rss_mb"), "rss_growth_mb": growth("rss_mb"),
-            "rss_max_mb": max((x["rss_mb"] for x in samples if x["rss_mb"]), default=None),
+            "rss_max_mb": max((x["rss_mb"] for x in samples if x["rss_mb"] and x["state"] is not None), default=None),
             "recorder_rss_growth_mb": growth("recorder_rss_mb"),
             "goals": {"sent": len(goals), "reached": len(reached), "not_reached": len(ended) - len(reached)},
             "faults": s["faults"], "overruns": s["overruns"], "ticks": s["ticks"], "lateness_ms": s["lateness_ms"],

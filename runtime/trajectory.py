@@ -13,7 +13,7 @@ class TrajectoryLog:
     """(t, x, y, yaw) samples; ``array()`` gives the kept ones in time order."""
 
     def __init__(self, capacity: int = 72_000):
-        self._a = np.zeros((capacity, 4))
+        self._a = np.full((capacity, 4), np.nan)  # written now: its pages count from the start, not as growth
         self.n = 0  # samples ever appended
 
     def append(self, t: float, x: float, y: float, yaw: float) -> None:
