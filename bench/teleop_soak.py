@@ -202,6 +202,7 @@ def plot(samples: list[dict], goals: list[dict], path: Path, warm_up: float) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    samples = [x for x in samples if x["state"] is not None]  # the run, not its shutdown
     t = [x["t"] for x in samples if x["rss_mb"]]
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(t, [x["rss_mb"] for x in samples if x["rss_mb"]], label="guidewalk-run")
