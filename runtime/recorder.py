@@ -271,13 +271,14 @@ class FlightRecorder:
         self.close()
 
 
-def thinned_images(perception: dict[str, np.ndarray] | None, tick: int, every: int) -> tuple[dict | None, bool]:
-    """The tick's perception arrays as float32 copies on every ``every``-th tick, else None; and whether
-    they could not be converted (counted as unserialisable by the caller)."""
+def thinned_images(perception: dict[str, np.ndarray] | None, tick: int, every: int,
+                   copy: bool = True) -> tuple[dict | None, bool]:
+    """The tick's perception arrays as float32 (copies unless ``copy`` is False) on every ``every``-th
+    tick, else None; and whether they could not be converted (counted as unserialisable by the caller)."""
     if not perception or tick % every:
         return None, False
     try:
-        return {k: np.array(v, dtype=np.float32) for k, v in perception.items() if v is not None}, False
+        return {k: np.array(v, dtype=np.float32, copy=copy or None) for k, v in perception.items() if v is not None}, False
     except (TypeError, ValueError):
         return None, True
 

@@ -91,7 +91,8 @@ class RecorderProcess:
     def record_tick(self, perception: dict[str, np.ndarray] | None = None, **fields: Any) -> None:
         """Like ``FlightRecorder.record_tick``: cheap, never raises; the policy's height scan and depth
         ride along every ``perception_every``-th tick."""
-        images, bad = thinned_images(perception, self._counts["ticks"], self.perception_every)
+        # no copy: the pickle below takes the arrays by value
+        images, bad = thinned_images(perception, self._counts["ticks"], self.perception_every, copy=False)
         self._counts["unserialisable"] += bad
         self._counts["ticks"] += 1
         self._put("tick", fields, images)
@@ -190,20 +191,23 @@ class RecorderProcess:
         try:
             self._proc.wait(timeout=10.0)
         except subprocess.TimeoutExpired:
-            self._kill()
+            self._proc.kill()
+            self._proc.wait()
         for f in (self._proc.stdin, self._proc.stdout):
             try:
                 f.close()
             except OSError:
                 pass
-        self._ring.close()
-        self._ring.unlink()
+        self._release_ring()
 
     def _kill(self) -> None:
         self._proc.kill()
         self._proc.wait()
+        self._release_ring()
+
+    def _release_ring(self) -> None:
         self._ring.close()
-        self._ring.unlink()
+        self._ring.unlink()  # the child unlinks it once attached; this covers a child that never did
 
     def __enter__(self) -> "RecorderProcess":
         return self

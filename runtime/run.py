@@ -99,11 +99,13 @@ class Run:
         goal = parse_goal(args.goal)
         policy = load_student(args.policy, args.stand_only)
         runner = PolicyRunner(policy, self.cfg.torch_threads) if policy is not None else None
-        self.recorder = self.open_recorder()  # a Foxglove port in use refuses the run before any link opens
+        self.open_recorder()  # a Foxglove port in use refuses the run before any link opens
         try:
             return await self.run_recorded(goal, policy, runner)
         finally:
             self.recorder.close()  # idempotent: a refusal after this point must not leave the child behind
+            if self.gc_watch is not None:  # its callback would outlive the run (in-process callers run main() again)
+                self.gc_watch.close()
 
     async def run_recorded(self, goal, policy, runner) -> int:
         """Open the links and drivers, arm the loop and supervise it; shut everything down after."""
@@ -174,7 +176,7 @@ class Run:
         if self.thread_pinning["errors"]:
             log.warning("runtime_cpus %s not applied everywhere: %s", cpus, self.thread_pinning["errors"])
 
-    def open_recorder(self):
+    def open_recorder(self) -> None:
         """The flight recorder's process (``runtime.recorder_process``), serving the Foxglove view of
         ``--foxglove`` too; a killed run's torn recording is recovered first. A port the view cannot bind
         stops the run before anything is armed."""
@@ -191,12 +193,11 @@ class Run:
         except (RecorderError, OSError) as e:
             what = f"--foxglove {self.args.foxglove}" if self.args.foxglove is not None else "the flight recorder"
             raise SystemExit(f"guidewalk-run: {what}: {e}") from None
-        self.recorder = recorder
+        self.recorder = recorder  # before the events below, so that they are recorded too
         if recovered is not None:
             self.event("recording_recovered", {"path": str(recovered)})
         if recorder.view_url is not None:
             self.event("foxglove", {"url": recorder.view_url})
-        return recorder
 
     def open_teleop_session(self):
         """The teleop server's own zenoh session: its endpoint, mutual TLS and access control when the
