@@ -33,9 +33,18 @@ import torch
 
 
 def inference_ms(calls: int = 2000) -> dict:
-    """``PolicyRunner.infer`` (assemble, TorchScript student, finite check) at one thread, p50/p99 ms."""
+    """``PolicyRunner.infer`` (assemble, TorchScript student, finite check) at one thread, p50/p99 ms: back to
+    back (the issue's figure) and paced as the control thread calls it (50 Hz on the runtime's clock).
+
+    Why both: on this shared VM the paced call starts with caches that other work used for 19 ms, and
+    takes 3-4x as long; at 1 kHz pacing the figures are those of back to back (docs/realtime.md).
+    """
+    import threading
+
     from policy.export import export_policy, load_policy
     from policy.networks import StudentNet
+    from runtime.clock import WallClock
+    from runtime.config import RuntimeConfig
     from runtime.policy_runner import PolicyRunner
 
     with tempfile.TemporaryDirectory() as d:
@@ -46,23 +55,20 @@ def inference_ms(calls: int = 2000) -> dict:
     meas = dict(pose_cmd=np.zeros((1, 3)), base_ang_vel=np.zeros((1, 3)), projected_gravity=np.array([[0, 0, -1.0]]),
                 joint_pos=np.asarray(c.default_q)[None], joint_vel=np.zeros((1, 26)), time_left=np.array([10.0]),
                 height_scan=np.full((1, 187), 1.8), depth=np.zeros((1, 18, 32)), walk_steps=np.array([0]))
-    # paced as the control thread calls it: on the runtime's clock, 50 Hz, sleeping then spinning to each deadline
-    import threading
-
-    from runtime.clock import WallClock
-    from runtime.config import RuntimeConfig
-
     cfg, clock, never = RuntimeConfig(), WallClock(), threading.Event()
-    deadline = clock.now()
-    t = []
-    for _ in range(calls):
-        deadline += cfg.period_s
-        clock.sleep_until(deadline, cfg.spin_us * 1e-6, never)
-        t0 = time.perf_counter()
-        runner.infer(**meas)
-        t.append((time.perf_counter() - t0) * 1e3)
-    t = np.array(t)
-    return {"p50": round(float(np.percentile(t, 50)), 4), "p99": round(float(np.percentile(t, 99)), 4)}
+
+    def timed(period_s: float) -> dict:
+        deadline, t = clock.now(), []
+        for _ in range(calls):
+            if period_s:  # sleeping then spinning to each deadline, as the control thread does
+                deadline += period_s
+                clock.sleep_until(deadline, cfg.spin_us * 1e-6, never)
+            t0 = time.perf_counter()
+            runner.infer(**meas)
+            t.append((time.perf_counter() - t0) * 1e3)
+        return {"p50": round(float(np.percentile(t, 50)), 4), "p99": round(float(np.percentile(t, 99)), 4)}
+
+    return {"back_to_back": timed(0.0), "paced": timed(cfg.period_s)}
 
 
 def cpu_times() -> list[int]:
@@ -182,7 +188,9 @@ def main() -> None:
                   f"{a[what]['max']:.3f} / {b[what]['max']:.3f}")
         print(f"overruns with / without real-time settings: {a['overruns']} / {b['overruns']}")
     inf = inference_ms(200 if args.quick else 2000)
-    print(f"policy inference ms (exported student path, 1 thread): p50 {inf['p50']:.3f}  p99 {inf['p99']:.3f}")
+    b, q = inf["back_to_back"], inf["paced"]
+    print(f"policy inference ms (exported student path, 1 thread): back to back p50 {b['p50']:.3f}  p99 {b['p99']:.3f}"
+          f"  |  paced at 50 Hz p50 {q['p50']:.3f}  p99 {q['p99']:.3f}")
     print(json.dumps({**results, "inference_ms": inf}))
 
 

@@ -88,63 +88,65 @@ class LatestDepth:
 
 
 class ZenohDepthSource:
-    """Subscribes to the DEPTH topic; strict decode and the transform run on this source's own thread."""
+    """Subscribes to the DEPTH topic into a one-slot ring; this source's thread waits in the ring's ``recv()``
+    (which releases the GIL) and runs the strict decode and the transform.
+
+    Why not a subscriber callback: it would run Python on zenoh's I/O thread, which then holds the GIL
+    off the control thread's CPU, where other work can preempt it (docs/realtime.md). The ring keeps the
+    newest frame only; the frames it skipped show as gaps in the wire sequence numbers (``dropped``).
+    """
 
     def __init__(self, session: zenoh.Session, keys: Keys, transform: DepthTransform,
                  stale_ms: float = 300.0):
         self.session, self.keys = session, keys
         self._core = LatestDepth(transform, stale_ms)
         self._decoder = wire.Decoder("depth", wire.MsgType.DEPTH)
-        self._cond = threading.Condition()
-        self._pending: bytes | None = None
-        self._stopping = False
+        self._last_seq: int | None = None
         self._dropped = 0
+        self._sub: zenoh.Subscriber | None = None
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="depth-source", daemon=True)
+        self._sub = self.session.declare_subscriber(self.keys.depth, zenoh.handlers.RingChannel(1))
+        self._thread = threading.Thread(target=self._run, args=(self._sub,), name="depth-source", daemon=True)
         self._thread.start()
-        self._sub = self.session.declare_subscriber(self.keys.depth, self._on_sample)
 
     def stop(self) -> None:
-        self._sub.undeclare()
-        with self._cond:
-            self._stopping = True
-            self._cond.notify()
+        if self._sub is not None:
+            self._sub.undeclare()  # closes the ring: the thread's recv() raises and it returns
+            self._sub = None
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: copy the bytes out and hand them over, nothing else."""
-        data = sample.payload.to_bytes()
-        with self._cond:
-            if self._pending is not None:
-                self._dropped += 1
-            self._pending = data
-            self._cond.notify()
-
-    def _run(self) -> None:
+    def _run(self, sub: zenoh.Subscriber) -> None:
         while True:
-            with self._cond:
-                self._cond.wait_for(lambda: self._pending is not None or self._stopping)
-                if self._stopping:
-                    return
-                data, self._pending = self._pending, None
-            out = self._decoder(data)
-            if out is not None:
-                header, msg = out
-                self._core.offer(header.stamp_ns, msg.depth_m)
+            try:
+                sample = sub.handler.recv()
+            except zenoh.ZError:  # undeclared: the source is stopping
+                return
+            out = self._decoder(sample.payload.to_bytes())
+            if out is None:
+                continue
+            header, msg = out
+            self._count_gap(header.seq)
+            self._core.offer(header.stamp_ns, msg.depth_m)
+
+    def _count_gap(self, seq: int) -> None:
+        """Frames the ring replaced (or the network lost) between two decoded ones; a restarted sender's
+        smaller sequence number counts as none."""
+        if self._last_seq is not None:
+            gap = (seq - self._last_seq - 1) & 0xFFFFFFFF
+            if gap < 1 << 31:
+                self._dropped += gap
+        self._last_seq = seq
 
     def latest(self) -> tuple[int, np.ndarray] | None:
         return self._core.latest()
 
     def health(self) -> DepthHealth:
-        with self._cond:
-            dropped = self._dropped
         return self._core.health({"decoded": self._decoder.accepted,
-                                  "rejected": sum(self._decoder.rejected.values()), "dropped": dropped})
+                                  "rejected": sum(self._decoder.rejected.values()), "dropped": self._dropped})
 
     @property
     def rejected(self) -> dict[str, int]:

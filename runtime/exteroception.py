@@ -11,7 +11,6 @@ Both serve the control loop as its pose source and extero source; depth comes fr
 from __future__ import annotations
 
 import copy
-import threading
 
 import numpy as np
 import zenoh
@@ -19,7 +18,7 @@ import zenoh
 from drivers import wire
 from drivers.depth_source import DepthSource
 from drivers.livox.receiver import LivoxReceiver
-from drivers.zenoh_bus import LatestSubscriber
+from drivers.zenoh_bus import LatestSubscriber, PolledLatest
 from drivers.zenoh_link import Keys
 from perception.mapping import TerrainPerception
 from perception.odometry import LidarOdometry, OdometryConfig, base_T_lidar
@@ -139,28 +138,21 @@ class RemoteExteroception(_WithDepth):
     def __init__(self, session: zenoh.Session, keys: Keys, depth: DepthSource | None = None):
         self._pose = LatestSubscriber(session, keys.odometry_pose, wire.MsgType.POSE, "perception pose")
         self._scan = LatestSubscriber(session, keys.height_scan, wire.MsgType.HEIGHT_SCAN, "height scan")
-        self._status_decoder = wire.Decoder("perception status", wire.MsgType.STATUS)
+        # polled in health(), not called back: no Python on zenoh's threads (docs/realtime.md)
+        self._status = PolledLatest(session, keys.perception_status, wire.MsgType.STATUS, "perception status")
         self.session, self.keys, self.depth_source = session, keys, depth
-        self._status: dict = {"ok": False, "flags": ["no_status"]}
-        self._lock = threading.Lock()
 
     def start(self) -> None:
         self._start_depth()
         self._pose.start()
         self._scan.start()
-        self._status_sub = self.session.declare_subscriber(self.keys.perception_status, self._on_status)
+        self._status.start()
 
     def stop(self) -> None:
         self._pose.stop()
         self._scan.stop()
-        self._status_sub.undeclare()
+        self._status.stop()
         self.depth_source.stop()
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        out = self._status_decoder(sample.payload.to_bytes())
-        if out is not None:
-            with self._lock:
-                self._status = out[1].body
 
     def latest(self) -> tuple[int, np.ndarray, np.ndarray] | None:
         m = self._pose.latest_message()
@@ -171,8 +163,9 @@ class RemoteExteroception(_WithDepth):
         return None if m is None else (m[0], m[2].scan)
 
     def health(self) -> dict:
-        with self._lock:
-            status = copy.deepcopy(self._status)
+        latest, _ = self._status.poll()
+        status = copy.deepcopy(latest[1].body) if latest is not None else {"ok": False, "flags": ["no_status"]}
         self._pose.latest_message(), self._scan.latest_message()  # polled: what waits is decoded (and counted)
-        rejected = {d.name: dict(d.rejected) for d in (self._pose.decoder, self._scan.decoder) if d.rejected}
+        rejected = {d.name: dict(d.rejected) for d in (self._pose.decoder, self._scan.decoder, self._status.decoder)
+                    if d.rejected}
         return {**status, "rejected": rejected, "depth": self.depth_source.health().__dict__}

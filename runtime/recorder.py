@@ -10,8 +10,14 @@ The control loop pays only for a snapshot of its fields (numpy arrays -> lists, 
 null, the perception arrays copied every ``perception_every``-th tick, unserialisable values -> a ``"<unserialisable TYPE>"`` string, arrays or lists above
 ``max_array_len`` items -> a size stub; each counted). JSON encoding, compression and disk I/O run on
 a background writer thread fed by a bounded queue: when it is full the tick is dropped and counted,
-so a slow disk never blocks the loop. Chunks are small (16 KiB, a quarter of a second of ticks) and
-the file is flushed twice a second, so a SIGKILL loses well under a second.
+so a slow disk never blocks the loop. Chunks are small (128 KiB, about half a second of ticks) and
+the file is flushed twice a second, so a SIGKILL loses about a second at most.
+
+A recording is split into parts of ``split_s`` seconds (10 minutes by default): ``flight.mcap``, then
+``flight.001.mcap``, ``flight.002.mcap``... Why: the MCAP writer keeps every chunk's index in memory
+until it writes the summary, so one file of a service's day would grow the recorder by megabytes an
+hour; a finished part also survives whatever happens to the one being written. Opening a recording
+removes the parts an earlier recording left beside the same first file (its first file is overwritten).
 
 A killed process leaves no summary or footer, and the ``mcap`` library's standard reader then reads
 nothing. ``recover_torn`` streams what a torn file holds into a finished one; ``guidewalk-run`` runs
@@ -65,8 +71,9 @@ EVENT_SCHEMA = {
     "additionalProperties": True,
 }
 _MAX_DEPTH = 8
-_CHUNK_BYTES = 16 * 1024
+_CHUNK_BYTES = 128 * 1024
 _FLUSH_S = 0.5
+SPLIT_S = 600.0
 _STOP = object()
 
 
@@ -78,10 +85,13 @@ class FlightRecorder:
 
     def __init__(self, path: str | Path | None, ring_seconds: float = 10.0, rate_hz: float = 50.0,
                  dump_dir: str | Path | None = None, queue_size: int = 512,
-                 max_array_len: int = 4096, view: Any | None = None, perception_every: int = 5) -> None:
+                 max_array_len: int = 4096, view: Any | None = None, perception_every: int = 5,
+                 split_s: float = SPLIT_S) -> None:
         if not isinstance(perception_every, int) or perception_every < 1:
             raise ValueError(f"perception_every must be a positive int, got {perception_every!r}")
         self.path = None if path is None else Path(path)
+        self.split_s = checked_split_s(split_s)
+        self.parts: list[Path] = []  # the recording's files, in order
         self.view = view  # a runtime.live_view.LiveView, fed from the writer thread
         self.perception_every = perception_every  # height scan and depth every Nth tick: 10 Hz at 50 Hz
         self.ring_seconds = float(ring_seconds)
@@ -93,14 +103,15 @@ class FlightRecorder:
         self._events: collections.deque = collections.deque(maxlen=256)
         self._lock = threading.Lock()
         self._stats = dict(ticks=0, events=0, written=0, dropped=0, errors=0, write_errors=0, view_errors=0,
-                           unserialisable=0, truncated=0, dumps=0, dump_errors=0)
+                           unserialisable=0, truncated=0, dumps=0, dump_errors=0, parts=0)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._closed = False
         self._thread: threading.Thread | None = None
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")
-            self._writer, self._channels = _open_mcap(self._file)
+            for stale in part_paths(self.path)[1:]:
+                stale.unlink()
+            self._open_part()
             self._thread = threading.Thread(target=self._write_loop, name="flight-recorder", daemon=True)
             self._thread.start()
 
@@ -187,6 +198,28 @@ class FlightRecorder:
             return out.tolist()
         return self._snapshot(a.tolist(), 1)
 
+    def _open_part(self) -> None:
+        path = self.path if not self.parts else part_path(self.path, len(self.parts))
+        self._file = open(path, "wb")
+        self._writer, self._channels = _open_mcap(self._file)
+        self._writer.add_metadata("part", {"index": str(len(self.parts)), "first": self.path.name})
+        self.parts.append(path)
+        self._stats["parts"] = len(self.parts)
+        self._part_started = time.monotonic()
+
+    def _finish_part(self) -> None:
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    def _next_part(self) -> None:
+        self._part_started = time.monotonic()  # a failing disk is tried again a part later, not every tick
+        try:
+            self._finish_part()
+        finally:
+            self._open_part()
+
     def _write_loop(self) -> None:
         last_flush = time.monotonic()
         while True:
@@ -204,6 +237,8 @@ class FlightRecorder:
                 if time.monotonic() - last_flush >= _FLUSH_S:
                     self._file.flush()
                     last_flush = time.monotonic()
+                if time.monotonic() - self._part_started >= self.split_s:
+                    self._next_part()
             except Exception:  # noqa: BLE001 - keep recording the next ticks
                 self._stats["write_errors"] += 1
 
@@ -259,10 +294,7 @@ class FlightRecorder:
             return
         self._queue.put(_STOP)
         self._thread.join()
-        try:
-            self._writer.finish()
-        finally:
-            self._file.close()
+        self._finish_part()
 
     def __enter__(self) -> FlightRecorder:
         return self
@@ -307,6 +339,25 @@ def _view_messages(item: tuple) -> list:
     """The Foxglove messages of one tick or event (``runtime.foxglove_topics``)."""
     channel, log_ns, snap, images = item
     return tick_messages(snap, log_ns, images) if channel == "tick" else event_messages(snap, log_ns)
+
+
+def checked_split_s(split_s: Any) -> float:
+    """A part's length in seconds, or ValueError."""
+    if isinstance(split_s, bool) or not isinstance(split_s, (int, float)) or not math.isfinite(split_s) or split_s <= 0:
+        raise ValueError(f"split_s must be a positive number of seconds, got {split_s!r}")
+    return float(split_s)
+
+
+def part_path(first: Path, index: int) -> Path:
+    """The ``index``-th part (1, 2, ...) of the recording whose first file is ``first``."""
+    return first.with_name(f"{first.stem}.{index:03d}{first.suffix}")
+
+
+def part_paths(first: str | Path) -> list[Path]:
+    """The recording's files on disk, in order: ``first`` (when there) and its numbered parts."""
+    first = Path(first)
+    parts = sorted(p for p in first.parent.glob(f"{first.stem}.[0-9][0-9][0-9]{first.suffix}"))
+    return ([first] if first.exists() else []) + parts
 
 
 def is_finished(path: str | Path) -> bool:

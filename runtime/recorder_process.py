@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.recorder import thinned_images
+from runtime.recorder import SPLIT_S, checked_split_s, thinned_images
 from runtime.shm_ring import ShmRing, ring_dir
 
 log = logging.getLogger(__name__)
@@ -61,9 +61,10 @@ class RecorderProcess:
 
     def __init__(self, path: str | Path, rate_hz: float = 50.0, foxglove_port: int | None = None,
                  perception_every: int = 5, slots: int = 512, slot_bytes: int = 16384,
-                 lossless: bool = False, start_timeout_s: float = 30.0) -> None:
+                 lossless: bool = False, start_timeout_s: float = 30.0, split_s: float = SPLIT_S) -> None:
         if not isinstance(perception_every, int) or perception_every < 1:
             raise ValueError(f"perception_every must be a positive int, got {perception_every!r}")
+        split_s = checked_split_s(split_s)
         self.path = Path(path)
         self.perception_every = perception_every
         # lossless (a lockstep rig, where waiting only slows simulated time): a full ring waits for the
@@ -78,7 +79,7 @@ class RecorderProcess:
         self._final_view: dict | None = None
         self._closed = False
         cmd = [sys.executable, "-m", "runtime.recorder_process", "--ring", str(self._ring.path), "--out", str(self.path),
-               "--rate-hz", repr(float(rate_hz)), "--nice", "0" if lossless else str(_NICE)] + ([] if foxglove_port is None else ["--foxglove", str(int(foxglove_port))])
+               "--rate-hz", repr(float(rate_hz)), "--split-s", repr(float(split_s)), "--nice", "0" if lossless else str(_NICE)] + ([] if foxglove_port is None else ["--foxglove", str(int(foxglove_port))])
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         ready = self._read_reply(start_timeout_s)
         if ready is None or not ready.get("ready"):
@@ -264,6 +265,7 @@ def serve(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--rate-hz", type=float, default=50.0)
     p.add_argument("--foxglove", type=int, default=None)
+    p.add_argument("--split-s", type=float, default=SPLIT_S)
     p.add_argument("--nice", type=int, default=_NICE)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -280,7 +282,8 @@ def serve(argv: list[str] | None = None) -> int:
 
             view = LiveView(args.foxglove)
         # the parent thins the perception images already: every one that arrives is recorded
-        recorder = FlightRecorder(args.out, rate_hz=args.rate_hz, view=view, perception_every=1)
+        recorder = FlightRecorder(args.out, rate_hz=args.rate_hz, view=view, perception_every=1,
+                                  split_s=args.split_s)
     except Exception as e:  # noqa: BLE001 - told to the parent, which refuses the run
         _reply({"ready": False, "error": f"{type(e).__name__}: {e}"})
         return 2

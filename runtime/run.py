@@ -165,13 +165,15 @@ class Run:
             self.close_io(parts)
 
     def pin_runtime_threads(self, loop: ControlLoop) -> None:
-        """``RuntimeConfig.runtime_cpus``: the process's other threads onto those CPUs, its children off them."""
+        """``RuntimeConfig.runtime_cpus``: the process's other Python threads onto those CPUs, its native threads
+        and children off them."""
         cpus = self.cfg.runtime_cpus
         if cpus is None:
             return
         from runtime.systemd import pin_runtime_threads
 
-        self.thread_pinning = pin_runtime_threads(cpus, keep={loop.native_id})
+        python_threads = {t.native_id for t in threading.enumerate() if t.native_id is not None}
+        self.thread_pinning = pin_runtime_threads(cpus, keep={loop.native_id}, python_threads=python_threads)
         self.event("runtime_threads", self.thread_pinning)
         if self.thread_pinning["errors"]:
             log.warning("runtime_cpus %s not applied everywhere: %s", cpus, self.thread_pinning["errors"])
@@ -180,12 +182,13 @@ class Run:
         """The flight recorder's process (``runtime.recorder_process``), serving the Foxglove view of
         ``--foxglove`` too; a killed run's torn recording is recovered first. A port the view cannot bind
         stops the run before anything is armed."""
-        from runtime.recorder import recover_torn
+        from runtime.recorder import part_paths, recover_torn
         from runtime.recorder_process import RecorderError, RecorderProcess
 
         out = self.args.out
         out.mkdir(parents=True, exist_ok=True)
-        recovered = recover_torn(out / "flight.mcap")  # a killed run's recording, before it is overwritten
+        # a killed run's recording (its last part), before a new one overwrites it
+        recovered = [r for part in part_paths(out / "flight.mcap") if (r := recover_torn(part)) is not None]
         simulated = getattr(self.clock, "simulated", False)
         try:
             recorder = RecorderProcess(out / "flight.mcap", rate_hz=self.cfg.rate_hz, foxglove_port=self.args.foxglove,
@@ -194,8 +197,8 @@ class Run:
             what = f"--foxglove {self.args.foxglove}" if self.args.foxglove is not None else "the flight recorder"
             raise SystemExit(f"guidewalk-run: {what}: {e}") from None
         self.recorder = recorder  # before the events below, so that they are recorded too
-        if recovered is not None:
-            self.event("recording_recovered", {"path": str(recovered)})
+        for path in recovered:
+            self.event("recording_recovered", {"path": str(path)})
         if recorder.view_url is not None:
             self.event("foxglove", {"url": recorder.view_url})
 

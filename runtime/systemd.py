@@ -249,25 +249,30 @@ def _descendants(pid: int | str = "self") -> list[int]:
     return out
 
 
-def pin_runtime_threads(cpus: list[int], keep: set[int]) -> dict:
-    """Every thread of this process but ``keep`` (native ids: the control thread keeps its own CPU) onto
-    ``cpus``, and this process's descendants (the recorder, perception and emulator processes) off them
-    when other CPUs are left; never raises.
+def pin_runtime_threads(cpus: list[int], keep: set[int], python_threads: set[int]) -> dict:
+    """The process's Python threads (``python_threads``, native ids) but ``keep`` (the control thread keeps
+    its own CPU) onto ``cpus``; its native threads (zenoh's I/O, torch's pools) and its descendants (the
+    recorder, perception and emulator processes) off them when other CPUs are left; never raises.
 
     Why: a thread holding the GIL that work elsewhere on the machine preempts holds up the control
     thread for that work's time slice (docs/realtime.md). On the control thread's CPU it only runs while
-    the control thread sleeps, and gives the GIL back within the switch interval when it wakes.
-    Threads started later inherit their creator's CPUs. Linux applies affinity per thread, so every
-    thread is set by its id.
+    the control thread sleeps, and gives the GIL back within the switch interval when it wakes. Native
+    threads never take the GIL (the runtime has no Python callbacks on zenoh's threads), so on that CPU
+    they would only stand between a GIL holder and the core. Threads started later inherit their
+    creator's CPUs. Linux applies affinity per thread, so every thread is set by its id.
     """
-    report: dict = {"cpus": list(cpus), "threads_pinned": 0, "children_moved": [], "errors": []}
+    report: dict = {"cpus": list(cpus), "threads_pinned": 0, "native_threads_moved": 0, "children_moved": [],
+                    "errors": []}
     elsewhere = sorted(set(range(os.cpu_count() or 1)) - set(cpus))
     for tid in _tasks():
         if tid in keep:
             continue
+        python = tid in python_threads
+        if not python and not elsewhere:
+            continue
         try:
-            os.sched_setaffinity(tid, cpus)
-            report["threads_pinned"] += 1
+            os.sched_setaffinity(tid, cpus if python else elsewhere)
+            report["threads_pinned" if python else "native_threads_moved"] += 1
         except OSError as e:
             report["errors"].append(f"thread {tid}: {e.strerror}")
     if elsewhere:

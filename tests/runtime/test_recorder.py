@@ -55,6 +55,36 @@ def test_ticks_and_events_round_trip(tmp_path: Path) -> None:
     assert rec.stats["written"] == 302 and rec.stats["dropped"] == rec.stats["errors"] == 0
 
 
+def test_a_long_recording_is_split_into_finished_parts_that_lose_no_tick(tmp_path: Path) -> None:
+    """Parts of ``split_s``: every part finished (summary and footer), the ticks across them complete and in
+    order; a new recording beside the same first file removes the parts of the earlier one."""
+    from runtime.recorder import is_finished, part_paths
+
+    path = tmp_path / "flight.mcap"
+    rng = np.random.default_rng(0)
+    with FlightRecorder(path, split_s=0.3) as rec:
+        for i in range(100):
+            _tick(rec, i, rng)
+            time.sleep(0.01)
+    parts = part_paths(path)
+    assert parts == rec.parts and len(parts) >= 3 and rec.stats["parts"] == len(parts)
+    assert [p.name for p in parts[:3]] == ["flight.mcap", "flight.001.mcap", "flight.002.mcap"]
+    assert all(is_finished(p) for p in parts)
+    ticks = [m["t"] for p in parts for m in _read(p)["tick"]]
+    assert ticks == [i * 0.02 for i in range(100)]
+    with FlightRecorder(path) as again:
+        _tick(again, 0, rng)
+    assert part_paths(path) == [path] and len(_read(path)["tick"]) == 1
+
+
+def test_a_part_length_that_is_not_a_positive_number_is_refused(tmp_path: Path) -> None:
+    import pytest
+
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "600"):
+        with pytest.raises(ValueError, match="split_s"):
+            FlightRecorder(tmp_path / "f.mcap", split_s=bad)
+
+
 def test_nan_becomes_null_and_numpy_scalars_convert(tmp_path: Path) -> None:
     path = tmp_path / "f.mcap"
     with FlightRecorder(path) as rec:

@@ -251,31 +251,40 @@ def test_the_guard_has_its_own_unit_started_before_the_runtime_which_wants_it(tm
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs: one for the runtime's threads, one for the rest")
-def test_runtime_threads_go_onto_their_cpus_and_children_off_them() -> None:
-    """In a process of its own (affinity is per thread; the test's must stay as it is): every thread but
-    the kept one lands on CPU 1, the child and grandchild on the others."""
+def test_python_threads_go_onto_their_cpus_native_threads_and_children_off_them() -> None:
+    """In a process of its own (affinity is per thread; the test's must stay as it is): every Python thread
+    but the kept one lands on CPU 1; zenoh's native threads, the child and the grandchild on the others."""
     code = (
         "import os, subprocess, sys, threading, time, json\n"
+        "from drivers.zenoh_link import open_session\n"
         "from runtime.systemd import pin_runtime_threads\n"
+        "session = open_session()\n"
         "stop = threading.Event()\n"
         "worker = threading.Thread(target=stop.wait); worker.start()\n"
         "kept = threading.Thread(target=stop.wait); kept.start()\n"
         "child = subprocess.Popen([sys.executable, '-c', 'import subprocess, sys, time; "
         "subprocess.Popen([sys.executable, \"-c\", \"import time; time.sleep(30)\"]); time.sleep(30)'])\n"
         "time.sleep(1.0)\n"
-        "report = pin_runtime_threads([1], keep={kept.native_id})\n"
+        "python = {t.native_id for t in threading.enumerate()}\n"
+        "report = pin_runtime_threads([1], keep={kept.native_id}, python_threads=python)\n"
         "aff = lambda tid: sorted(os.sched_getaffinity(tid))\n"
+        "native = [int(t) for t in os.listdir('/proc/self/task') if int(t) not in python]\n"
         "print(json.dumps({'report': report, 'main': aff(0), 'worker': aff(worker.native_id), "
-        "'kept': aff(kept.native_id), 'children': [aff(c) for c in report['children_moved']]}))\n"
-        "stop.set(); [subprocess.run(['kill', str(c)]) for c in report['children_moved']]\n")
+        "'kept': aff(kept.native_id), 'native': [aff(t) for t in native], "
+        "'children': [aff(c) for c in report['children_moved']]}))\n"
+        "stop.set(); [subprocess.run(['kill', str(c)]) for c in report['children_moved']]\n"
+        "session.close()\n")
     import json
 
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     everything = sorted(range(os.cpu_count()))
+    others = [x for x in everything if x != 1]
     assert out["main"] == out["worker"] == [1] and out["kept"] == everything, out
+    assert out["native"] and all(n == others for n in out["native"]), out  # zenoh's I/O threads
+    assert out["report"]["native_threads_moved"] == len(out["native"]), out
     assert len(out["report"]["children_moved"]) == 2 and not out["report"]["errors"], out
-    assert all(c == [x for x in everything if x != 1] for c in out["children"]), out
+    assert all(c == others for c in out["children"]), out
 
 
 def test_with_runtime_cpus_the_unit_leaves_the_process_every_cpu(tmp_path: Path) -> None:

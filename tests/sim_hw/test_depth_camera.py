@@ -316,6 +316,38 @@ def test_malformed_depth_messages_are_counted_not_raised(link) -> None:
         pub.undeclare()
 
 
+def test_a_slow_transform_keeps_the_newest_frame_and_counts_the_skipped_ones(link) -> None:
+    """A burst faster than the transform: the source ends on the burst's last frame, and the frames the ring
+    replaced show as sequence gaps in ``dropped`` (so do frames lost before it)."""
+    emu, runtime, keys = link
+    fast = DepthTransform()
+
+    def slow(depth_m: np.ndarray) -> np.ndarray:
+        time.sleep(0.05)
+        return fast(depth_m)
+
+    source = ZenohDepthSource(runtime, keys, slow)
+    source.start()
+    pub = emu.declare_publisher(keys.depth)
+    frame = lambda seq: wire.encode(wire.DepthMsg(np.full((36, 64), 1.5, np.float32)), seq, 1000 + seq)  # noqa: E731
+    try:
+        _wait(lambda: (pub.put(frame(1)), source.latest() is not None)[1])  # connected
+        pub.put(frame(100))  # 98 frames lost on the way
+        _wait(lambda: source.latest()[0] == 1100)
+        at_100 = source.health().counters
+        assert at_100["dropped"] == 98, at_100
+        for seq in range(101, 121):
+            pub.put(frame(seq))
+        _wait(lambda: source.latest()[0] == 1120)
+        c = source.health().counters
+        used = c["frames"] - at_100["frames"]
+        assert used < 20 and c["dropped"] == 98 + 20 - used, c  # each frame of the burst used or counted
+    finally:
+        source.stop()
+        pub.undeclare()
+    assert source._thread is None  # stop() ends the source's thread
+
+
 # --- Orbbec ------------------------------------------------------------------------------------------
 def test_orbbec_without_sdk_names_the_pip_package() -> None:
     try:
