@@ -31,6 +31,7 @@ from drivers.robot import ROBOT, RobotDescription
 from policy.contract import PolicyContract, pose_command
 from runtime.clock import Clock, WallClock
 from runtime.config import RuntimeConfig
+from runtime.gc_schedule import TickGc
 from runtime.goals import Goal, GoalKeeper
 from runtime.latch import LatchFile
 from runtime.policy_runner import PolicyRunner
@@ -142,6 +143,7 @@ class ControlLoop:
         self._halt_budget_s: float | None = None
         self.required_inputs = {"joint_state", "imu"}
         self.rt_report: dict | None = None
+        self.tick_gc: TickGc | None = None  # made by the control thread
         self._bus_unhealthy_since: float | None = None
         latched = latch.read() if latch is not None else None
         if latched is not None:  # a fault before a restart: stay damped until someone resets it
@@ -216,6 +218,8 @@ class ControlLoop:
         threads = ThreadsCpu() if self.cfg.trace_late_wakes else None  # who ran while it waited
         ran_since = threads.snapshot() if threads is not None else None
         me = threading.get_native_id()
+        tick_gc = TickGc()  # no collection in another thread while this one must wake (runtime.gc_schedule)
+        self.tick_gc = tick_gc
         deadline = clock.now() + period
         try:
             while not self._stop.is_set():
@@ -248,6 +252,7 @@ class ControlLoop:
                     deadline += (int(behind / period) + 1) * period
                 elif not late:
                     self._consecutive_overruns = 0
+                tick_gc.collect_due(deadline - clock.now())
         except Exception as e:  # never leave the robot driven by a dead loop
             log.exception("control loop crashed")
             self.state.healthy = False
@@ -255,6 +260,7 @@ class ControlLoop:
             self._send_damping("crash")
             self.state.mode, self.state.reason = Mode.DAMP.value, "control loop crashed"
         finally:
+            tick_gc.close()
             sched.close()
             if threads is not None:
                 threads.close()

@@ -5,7 +5,9 @@ the live view's logging held the GIL for about a third of the time any thread of
 (``py-spy record --gil``, docs/realtime.md), each piece a C call that does not yield at the switch
 interval. A SCHED_FIFO control thread waking on time then waited for it. Here the control thread only
 pickles its tick (one C call, arrays by value) into ``runtime.shm_ring``; no thread of the runtime's
-process wakes to record, and the recorder's process runs at a lower priority (nice 10).
+process wakes to record. The recorder's process runs at the runtime's own priority: at nice 10, a busy
+process at nice 0 on the same CPU left it a tenth of the core, and it dropped 7 % of the ticks
+(docs/realtime.md); ``runtime_cpus`` keeps it off the control thread's CPU.
 
 ``RecorderProcess`` keeps ``FlightRecorder``'s interface (``record_tick``, ``record_event``, ``dump``,
 ``stats``, ``close``). Commands (dump, stats, close) go over the child's stdin and are answered on its
@@ -36,7 +38,7 @@ from runtime.shm_ring import ShmRing, ring_dir
 
 log = logging.getLogger(__name__)
 _PUMP_S = 0.02  # the child reads the ring at 50 Hz: a tick's worth each time
-_NICE = 10
+_NICE = 0
 _LOSSLESS_WAIT_S = 10.0  # a lossless writer waits this long for a stuck reader, then drops
 
 
@@ -68,7 +70,7 @@ class RecorderProcess:
         self.path = Path(path)
         self.perception_every = perception_every
         # lossless (a lockstep rig, where waiting only slows simulated time): a full ring waits for the
-        # reader; otherwise the record is dropped and counted, and the child runs at a lower priority
+        # reader; otherwise the record is dropped and counted
         self.lossless = lossless
         self._ring = ShmRing.create(ring_dir() / f"guidewalk-recorder-{os.getpid()}-{uuid.uuid4().hex[:8]}.ring",
                                     slots, slot_bytes)
@@ -79,7 +81,7 @@ class RecorderProcess:
         self._final_view: dict | None = None
         self._closed = False
         cmd = [sys.executable, "-m", "runtime.recorder_process", "--ring", str(self._ring.path), "--out", str(self.path),
-               "--rate-hz", repr(float(rate_hz)), "--split-s", repr(float(split_s)), "--nice", "0" if lossless else str(_NICE)] + ([] if foxglove_port is None else ["--foxglove", str(int(foxglove_port))])
+               "--rate-hz", repr(float(rate_hz)), "--split-s", repr(float(split_s)), "--nice", str(_NICE)] + ([] if foxglove_port is None else ["--foxglove", str(int(foxglove_port))])
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         ready = self._read_reply(start_timeout_s)
         if ready is None or not ready.get("ready"):

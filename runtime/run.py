@@ -479,7 +479,8 @@ class Run:
                    "seed": self.args.seed, "rig": self.args.rig if sim else None,
                    "command_latency_ms": self.args.latency_ms if sim else None, "realtime": loop.rt_report,
                    "runtime_threads": self.thread_pinning,
-                   "gc": None if self.gc_watch is None else self.gc_watch.report(),
+                   "gc": None if self.gc_watch is None else {
+                       **self.gc_watch.report(), "on_the_control_thread": None if loop.tick_gc is None else loop.tick_gc.report()},
                    "recorder": self.recorder.stats, "config": config_dict(self.cfg),
                    "foxglove": self.recorder.view_stats,
                    "exteroception": self.extero_final, "joint_bus": bus_report(loop.bus),
