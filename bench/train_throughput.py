@@ -1,13 +1,18 @@
 """Training throughput on this machine, in one run:
-- raw physics of the CPU backend (mujoco.rollout, 2 threads): physics steps/s and policy steps/s, from
-  a standing robot (the cheapest contacts) and from the env's live states (walking, falling, resets);
+- raw physics of the chosen backend (``--physics rollout``: mujoco.rollout, 2 threads; ``--physics warp``:
+  MuJoCo Warp on the device it finds, a CUDA GPU or Warp's CPU device): physics steps/s and policy
+  steps/s, from a standing robot (the cheapest contacts) and from the env's live states (walking,
+  falling, resets);
 - the teacher env's full env-steps/s (observations, rewards, resets and PPO actor inference), as a
   ratio to the live-state raw policy-step figure (goal >= 0.5);
-- the PPO(+AMP) update time per iteration of the cpu preset;
+- the iteration split of the cpu preset's PPO(+AMP) iteration: physics, the env's own logic,
+  actor inference and rollout storage, and the update (seconds per iteration and shares);
 - the student (navigation) env with ray-cast noisy depth, DWA at 10 Hz, composite-teacher labels and
   student inference: env-steps/s; and the time per policy update of DAgger (one minibatch) and of
   PPO + BC (one minibatch), the pair the paper reports as 0.08 s vs 0.24 s.
-Run: python bench/train_throughput.py [--envs 512] [--student-envs 128]
+Run: python bench/train_throughput.py [--envs 512] [--student-envs 128] [--physics warp] [--quick]
+(Warp compiles its kernels on the first step of a model, ~1 min on a CPU, then reads them from its cache;
+that step is outside every timing.)
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from training.env import KuavoLocoEnv
+from training.physics_backend import TRAINING_PHYSICS
 from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS, env_config, train_config
 
@@ -33,23 +39,53 @@ from training.teacher import PRESETS, env_config, train_config
 _TEACHER = _Path(__file__).resolve().parents[1] / "training" / "checkpoints" / "teacher_cpu" / "latest.pt"
 
 
+class StepTimer:
+    """Wraps a backend's ``step`` on the instance and adds up its wall time: the physics share of an env step."""
+
+    def __init__(self, backend) -> None:
+        self.seconds = 0.0
+        self._step = backend.step
+        backend.step = self
+
+    def __call__(self, state: np.ndarray, control: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        out = self._step(state, control)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+
+def backend_device(env: KuavoLocoEnv) -> str:
+    """Where the physics runs, in words: the Warp device, or the CPU threads of mujoco.rollout."""
+    device = getattr(env.backend, "device", None)
+    return f"Warp device {device}" if device is not None else f"CPU, {env.cfg.nthread} mujoco.rollout threads"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--envs", type=int, default=PRESETS["cpu"]["env"]["num_envs"])
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--student-envs", type=int, default=STUDENT_PRESETS["cpu"]["envs"])
+    p.add_argument("--physics", choices=TRAINING_PHYSICS, default="rollout", help="the physics backend to time")
     p.add_argument("--quick", action="store_true", help="16 robots for 3 steps: the code path in seconds")
     args = p.parse_args()
     if args.quick:
         args.envs, args.steps, args.student_envs = 16, 3, 8
+    if args.physics == "warp":
+        from training.physics_warp import WarpUnavailable, import_mujoco_warp
+
+        try:
+            import_mujoco_warp()
+        except WarpUnavailable as e:
+            p.error(str(e))
     torch.set_num_threads(1)
-    cfg = env_config("cpu")
+    cfg = env_config("cpu", physics=args.physics)
     cfg.num_envs = args.envs
     env = KuavoLocoEnv(cfg)
     be, n = env.backend, env.num_envs
+    device = backend_device(env)
     control = np.repeat(env.targets[:, None, :], cfg.decimation, axis=1)
     state = env.state.copy()
-    be.step(state, control)
+    be.step(state, control)  # Warp: compiles (or loads) the kernels, captures the CUDA graph
     t0 = time.perf_counter()
     for _ in range(args.steps):
         be.step(state, control)  # always from the same upright state: the standing-contact cost
@@ -60,14 +96,8 @@ def main() -> None:
     with torch.inference_mode():
         for _ in range(5):
             obs, *_ = env.step(alg.act(obs))
-        t0 = time.perf_counter()
-        steps = runner.cfg["num_steps_per_env"]
-        for _ in range(steps):
-            actions = alg.act(obs)
-            obs, rew, dones, extras = env.step(actions)
-            alg.process_env_step(obs, rew, dones, extras)
-        full = steps * n / (time.perf_counter() - t0)
-        alg.compute_returns(obs)
+        split = collect(env, alg, obs, runner.cfg["num_steps_per_env"])
+    full = split["steps"] * n / split["collect_s"]
     # raw physics again from the states the env is in now (stepping robots, falls, resets): the same
     # contact load as the full steps above, so the ratio isolates the env's own overhead
     live, live_control = env.state.copy(), np.repeat(env.targets[:, None, :], cfg.decimation, axis=1)
@@ -78,25 +108,59 @@ def main() -> None:
     t0 = time.perf_counter()
     alg.update()
     update_s = time.perf_counter() - t0
+    steps = split["steps"]
     policy_raw, policy_live = raw / cfg.decimation, raw_live / cfg.decimation
-    print(f"raw physics ({n} envs, nthread {cfg.nthread}), standing: {raw:,.0f} physics steps/s = {policy_raw:,.0f} "
+    print(f"physics: {args.physics} on {device}")
+    print(f"raw physics ({n} envs), standing: {raw:,.0f} physics steps/s = {policy_raw:,.0f} "
           f"policy steps/s; from the env's live states: {raw_live:,.0f} = {policy_live:,.0f} policy steps/s")
     print(f"teacher env, full step incl. obs/rewards/resets/PPO inference: {full:,.0f} env-steps/s "
           f"(ratio {full / policy_live:.2f} to live-state physics, goal >= 0.5; {full / policy_raw:.2f} to standing)")
     print(f"PPO+AMP update per iteration (cpu preset, {n} x {steps} samples): {update_s:.2f} s")
+    shares = iteration_split(split, update_s)
+    print("iteration split (s per iteration, share): " + ", ".join(
+        f"{k} {v:.3f} s {shares[k]:.0%}" for k, v in shares["seconds"].items()))
     env.close()
-    student = student_figures(args.student_envs)
+    student = student_figures(args.student_envs, args.physics)
     print(f"student env ({args.student_envs} envs, depth 18x32 ray-cast at 10 Hz, DWA 10 Hz, teacher labels, student "
           f"inference): {student['env_steps_per_s']:,.0f} env-steps/s")
     print(f"time per policy update: DAgger {student['dagger_update_s']:.3f} s, PPO+BC {student['ppo_bc_update_s']:.3f} s "
           f"(ratio {student['ppo_bc_update_s'] / student['dagger_update_s']:.1f}; paper 0.08 s vs 0.24 s)")
-    print(json.dumps({"envs": n, "physics_steps_per_s": round(raw), "policy_steps_per_s_raw": round(policy_raw),
-                      "physics_steps_per_s_live": round(raw_live), "env_steps_per_s": round(full),
-                      "ratio": round(full / policy_live, 3), "ratio_to_standing": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
+    print(json.dumps({"physics": args.physics, "device": device, "envs": n, "physics_steps_per_s": round(raw),
+                      "policy_steps_per_s_raw": round(policy_raw), "physics_steps_per_s_live": round(raw_live),
+                      "env_steps_per_s": round(full), "ratio": round(full / policy_live, 3),
+                      "ratio_to_standing": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
+                      "iteration_split_s": {k: round(v, 4) for k, v in shares["seconds"].items()},
                       "student": {k: round(v, 4) for k, v in student.items()}}))
 
 
-def student_figures(num_envs: int) -> dict[str, float]:
+def collect(env: KuavoLocoEnv, alg, obs, steps: int) -> dict[str, float]:
+    """One iteration's rollout collection, timed in parts: physics (the backend's ``step``), the rest of
+    ``env.step`` (observations, rewards, resets), and the actor with the rollout storage."""
+    timer = StepTimer(env.backend)
+    env_s = 0.0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        actions = alg.act(obs)
+        t1 = time.perf_counter()
+        obs, rew, dones, extras = env.step(actions)
+        env_s += time.perf_counter() - t1
+        alg.process_env_step(obs, rew, dones, extras)
+    collect_s = time.perf_counter() - t0
+    alg.compute_returns(obs)
+    del env.backend.step  # the instance attribute: the class's step again
+    return {"steps": steps, "collect_s": collect_s, "physics_s": timer.seconds, "env_s": env_s - timer.seconds,
+            "policy_s": collect_s - env_s}
+
+
+def iteration_split(split: dict[str, float], update_s: float) -> dict:
+    """Seconds per iteration of physics, env logic, actor + storage and update, and their shares."""
+    seconds = {"physics": split["physics_s"], "env": split["env_s"], "actor+storage": split["policy_s"],
+               "update": update_s}
+    total = sum(seconds.values())
+    return {"seconds": seconds, **{k: v / total for k, v in seconds.items()}}
+
+
+def student_figures(num_envs: int, physics: str = "rollout") -> dict[str, float]:
     """The Stage 1 collection step and the two update times, with a random-weight teacher of the cpu
     preset's size (a timing fixture: the cost does not depend on the weights)."""
     from policy.networks import StudentNet
@@ -107,7 +171,7 @@ def student_figures(num_envs: int) -> dict[str, float]:
 
     # the cpu preset's grid (obstacle and detour rows, a layout each); the committed checkpoint only sets the
     # physics the teacher was trained with (residual reference, gain blend), the timing fixture stays random
-    cfg = nav_config("cpu", TeacherCheckpoint.read(_TEACHER), num_envs=num_envs)
+    cfg = nav_config("cpu", TeacherCheckpoint.read(_TEACHER), num_envs=num_envs, physics=physics)
     env = KuavoNavEnv(cfg)
     teacher = OnPolicyRunner(env, copy.deepcopy(train_config("cpu", amp=False)), log_dir=None, device="cpu").alg.actor
     env.teacher = teacher

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from training.eval_teacher import ROBOTS
 from training.nav_env import LEVEL_SAMPLING
-from training.physics_backend import PHYSICS
+from training.physics_backend import PHYSICS, TRAINING_PHYSICS
 from training.student import ABLATIONS
 from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS
@@ -25,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--nthread", type=int, default=2, help="physics threads")
     t.add_argument("--torch-threads", type=int, default=1)
     t.add_argument("--no-amp", action="store_true", help="plain PPO with the gait priors only")
+    _physics_option(t, TRAINING_PHYSICS, "MuJoCo in threads (mujoco.rollout), or MuJoCo Warp (the GPU if there is one)")
     e = sub.add_parser("eval-teacher", help="velocity tracking and fall rate per terrain")
     e.add_argument("--checkpoint", type=Path, required=True)
     e.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -49,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="aim DWA down a shortest path when a wall blocks the line to the goal (training.route)")
     s.add_argument("--levels", choices=LEVEL_SAMPLING, default="curriculum",
                    help="each episode's terrain level: the success curriculum, or a uniform draw over all levels")
+    _physics_option(s, TRAINING_PHYSICS, "MuJoCo in threads (mujoco.rollout), or MuJoCo Warp (the GPU if there is one)")
     v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
     who = v.add_mutually_exclusive_group(required=True)
     who.add_argument("--policy", type=Path, help="exported student (TorchScript)")
@@ -58,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--level", type=int, default=1,
                    help="terrain difficulty: a level of the training curriculum (0 = easiest)")
     v.add_argument("--name", default="ours", help="row name in the table")
-    v.add_argument("--physics", choices=PHYSICS, default="rollout",
-                   help="training's physics, or the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow)")
+    _physics_option(v, PHYSICS, "training's physics, the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow), "
+                                "or training's on MuJoCo Warp")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     tb = sub.add_parser("table", help="one Table 1 from several evaluations (ours, each ablation that was run)")
     tb.add_argument("--row", nargs=2, action="append", metavar=("NAME", "EVAL_JSON"), required=True,
@@ -69,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--nproc", type=int, default=2, help="ranks to spawn")
     d.add_argument("--tolerance", type=float, default=1e-5, help="largest parameter difference from one process")
     args = p.parse_args(argv)
+    if getattr(args, "physics", None) == "warp":
+        _require_warp(p)
     if args.cmd == "ddp-check":
         from training.ddp_check import report
 
@@ -80,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
         out = args.out or Path(f"runs/teacher_{args.preset}")
         path = train_teacher(args.preset, out, args.iterations, args.resume, args.seed, args.nthread,
-                             args.torch_threads, amp=not args.no_amp)
+                             args.torch_threads, amp=not args.no_amp, physics=args.physics)
         print(f"checkpoint: {path}")
     elif args.cmd == "eval-teacher":
         from training.eval_teacher import run
@@ -98,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.teacher.is_file():
             p.error(f"no teacher checkpoint at {args.teacher}")
         out = args.out or Path(f"runs/student_{args.preset}" + (f"_{args.ablation}" if args.ablation else ""))
-        run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route, args.levels)
+        run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route,
+                         args.levels, args.physics)
         path = train_student(run, args.dagger_rounds, args.ppo_iterations)
         print(f"student: {path}")
     elif args.cmd == "eval":
@@ -122,6 +127,20 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             p.error(str(e))
     return 0
+
+
+def _physics_option(parser: argparse.ArgumentParser, choices: tuple[str, ...], help: str) -> None:
+    parser.add_argument("--physics", choices=choices, default="rollout", help=help)
+
+
+def _require_warp(parser: argparse.ArgumentParser) -> None:
+    """Stop with one line (not a traceback from deep in the env) when ``--physics warp`` cannot run here."""
+    from training.physics_warp import WarpUnavailable, import_mujoco_warp
+
+    try:
+        import_mujoco_warp()
+    except WarpUnavailable as e:
+        parser.error(str(e))
 
 
 if __name__ == "__main__":

@@ -131,6 +131,8 @@ class EnvConfig:
     residual_reference: bool = False
     # "rollout": MuJoCo position actuators at dt (training). "emulator": the HIL emulator's explicit
     # 1 kHz PD with its torque-speed roll-off (``EmulatorDriveBackend``), for sim-to-sim evaluation.
+    # "warp": the same model as "rollout" on MuJoCo Warp (``training.physics_warp``), all envs as one batch
+    # of worlds on the GPU when there is one (Warp's CPU device otherwise); needs mujoco-warp.
     physics: str = "rollout"
 
     @property
@@ -336,6 +338,10 @@ class KuavoLocoEnv(VecEnv):
             self.backend = RolloutBackend(variants, self.num_envs, cfg.decimation, cfg.nthread)
         elif cfg.physics == "emulator":
             self.backend = EmulatorDriveBackend(variants, self.num_envs, cfg.decimation)
+        elif cfg.physics == "warp":  # imported here: only this choice needs mujoco-warp (WarpUnavailable without)
+            from training.physics_warp import WarpBackend
+
+            self.backend = WarpBackend(variants, self.num_envs, cfg.decimation)
         else:
             raise ValueError(f"physics must be one of {PHYSICS}, not {cfg.physics!r}")
         if cfg.level_rule not in LEVEL_RULES:

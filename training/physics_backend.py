@@ -2,8 +2,10 @@
 
 CPU backend: native MuJoCo through ``mujoco.rollout`` (one call per policy step, ``nstep`` =
 decimation, threads release the GIL). Each env can have its own model variant (domain
-randomisation of masses, friction, gains); all variants share one size signature. A GPU backend
-(MuJoCo Warp) implements the same three methods over device arrays.
+randomisation of masses, friction, gains); all variants share one size signature. The MuJoCo Warp
+backend (``training.physics_warp.WarpBackend``, ``physics="warp"``) implements the same three methods
+over one batch of worlds on a Warp device (a CUDA GPU, or Warp's CPU device); it is imported lazily,
+so nothing else here needs mujoco-warp.
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from drivers.pd_law import pd_torque
 from drivers.robot import ROBOT
 
 
-PHYSICS = ("rollout", "emulator")  # the backends an env can be built on (``EnvConfig.physics``)
+PHYSICS = ("rollout", "emulator", "warp")  # the backends an env can be built on (``EnvConfig.physics``)
+TRAINING_PHYSICS = ("rollout", "warp")  # fast enough to train on (the emulator's 1 kHz drives are for evaluation)
 
 
 class PhysicsBackend(Protocol):

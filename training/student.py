@@ -28,6 +28,7 @@ from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.distill import DAgger, DAggerConfig, run_dagger
 from training.distributed import DataParallelRunner, check_in_sync, init
 from training.nav_env import KuavoNavEnv, NavConfig
+from training.physics_backend import PHYSICS
 from training.route import RouteConfig
 from training.teacher import atomic_save, trained_modules
 from training.terrain import TERRAIN_TYPES, TerrainConfig
@@ -58,12 +59,15 @@ class StudentRun:
     nthread: int = 2
     route: bool = False  # DWA aimed down a shortest path round walls (training.route)
     levels: str = "curriculum"  # each episode's difficulty level (NavConfig.levels)
+    physics: str = "rollout"  # the envs' physics backend (training.physics_backend.PHYSICS; "warp": MuJoCo Warp)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         if self.ablation is not None and self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; choose from {ABLATIONS}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"unknown physics {self.physics!r}; choose from {PHYSICS}")
 
     @property
     def stage1(self) -> bool:
@@ -76,7 +80,7 @@ class StudentRun:
 
 def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: int = 2,
                navigation_guidance: bool = True, num_envs: int | None = None, route: bool = False,
-               levels: str = "curriculum") -> NavConfig:
+               levels: str = "curriculum", physics: str = "rollout") -> NavConfig:
     """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid and
     walls across the line to the goal ``detour_rows``, each a different layout at every level: a student
     that saw one layout per level learnt those layouts."""
@@ -84,7 +88,7 @@ def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: 
     types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
     cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels,
                     extra_budget_s=p.get("extra_budget_s", (0.0, 0.0)))
-    cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
+    cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread, physics=physics,
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
                       arms_active=teacher.arms_active, terrain=TerrainConfig(types=types, levels=p["levels"]))
     return cfg
@@ -135,13 +139,14 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     p = PRESETS[run.preset]
     teacher = TeacherCheckpoint.read(run.teacher)
     cfg = nav_config(run.preset, teacher, ranks.seed(run.seed), run.nthread,
-                     navigation_guidance=run.ablation != "no_nav_guidance", route=run.route, levels=run.levels)
+                     navigation_guidance=run.ablation != "no_nav_guidance", route=run.route, levels=run.levels,
+                     physics=run.physics)
     env = make_env(teacher, cfg)
     student = StudentNet()
     timings: dict[str, float] = {}
     provenance: dict = {"teacher": str(run.teacher), "teacher_iteration": teacher.iteration, "preset": run.preset,
                         "ablation": run.ablation, "seed": run.seed, "route": run.route, "levels": run.levels,
-                        "commit": _git_commit()}
+                        "physics": run.physics, "commit": _git_commit()}
     t0 = time.time()
     if run.stage1:
         dcfg = replace(p["dagger"], seed=ranks.seed(run.seed))

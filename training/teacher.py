@@ -53,9 +53,10 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def env_config(preset: str, seed: int = 0, nthread: int = 2) -> EnvConfig:
+def env_config(preset: str, seed: int = 0, nthread: int = 2, physics: str = "rollout") -> EnvConfig:
+    """The preset's env on the ``physics`` backend (``training.physics_backend.PHYSICS``)."""
     p = PRESETS[preset]
-    cfg = EnvConfig(seed=seed, nthread=nthread, **p["env"])
+    cfg = EnvConfig(seed=seed, nthread=nthread, physics=physics, **p["env"])
     cfg.dr = replace(cfg.dr, variants=p["dr_variants"])
     return cfg
 
@@ -128,16 +129,20 @@ def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
 
 
 def train_teacher(preset: str, out: Path, iterations: int | None = None, resume: bool = False, seed: int = 0,
-                  nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True) -> Path:
+                  nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True,
+                  physics: str = "rollout") -> Path:
     """Train (or continue) the locomotion teacher; returns the checkpoint path.
 
     Under ``torchrun`` every rank runs its own environments (its own seed) and the updates are
     data-parallel (``training.distributed``); rank 0 alone writes the checkpoint and the logs, and a
-    checkpoint resumes at any world size (a rank whose robots' levels were not saved draws them anew)."""
+    checkpoint resumes at any world size (a rank whose robots' levels were not saved draws them anew).
+    ``physics``: the backend the envs step on ("rollout", or "warp" for MuJoCo Warp: the same model, contacts
+    and solver settings, so a checkpoint of one can be resumed or evaluated on the other; how closely the
+    two agree is measured in tests/training/test_warp_backend.py)."""
     torch.set_num_threads(torch_threads)
     ranks = init("cpu")
     out.mkdir(parents=True, exist_ok=True)
-    ecfg = env_config(preset, ranks.seed(seed), nthread)
+    ecfg = env_config(preset, ranks.seed(seed), nthread, physics)
     ecfg.amp = amp
     env = KuavoLocoEnv(ecfg)
     cfg = train_config(preset, amp)
