@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="terrain difficulty: a level of the training curriculum (0 = easiest)")
     v.add_argument("--name", default="ours", help="row name in the table")
     _physics_option(v, PHYSICS, "training's physics, the HIL emulator's explicit 1 kHz PD (sim-to-sim check; slow), "
-                                "or training's on MuJoCo Warp")
+                                "or training's on MuJoCo Warp", default="rollout")
     v.add_argument("--out", type=Path, default=None, help="output folder (default next to the policy)")
     tb = sub.add_parser("table", help="one Table 1 from several evaluations (ours, each ablation that was run)")
     tb.add_argument("--row", nargs=2, action="append", metavar=("NAME", "EVAL_JSON"), required=True,
@@ -71,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--nproc", type=int, default=2, help="ranks to spawn")
     d.add_argument("--tolerance", type=float, default=1e-5, help="largest parameter difference from one process")
     args = p.parse_args(argv)
+    if args.cmd in ("teacher", "student") and args.physics is None:
+        args.physics = _preset_physics(args.cmd, args.preset)
     if getattr(args, "physics", None) == "warp":
         _require_warp(p)
     if args.cmd == "ddp-check":
@@ -129,8 +131,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _physics_option(parser: argparse.ArgumentParser, choices: tuple[str, ...], help: str) -> None:
-    parser.add_argument("--physics", choices=choices, default="rollout", help=help)
+def _physics_option(parser: argparse.ArgumentParser, choices: tuple[str, ...], help: str,
+                    default: str | None = None) -> None:
+    """``--physics``; without a default the preset's backend is used (``paper``: warp, the others rollout)."""
+    parser.add_argument("--physics", choices=choices, default=default, help=help)
+
+
+def _preset_physics(cmd: str, preset: str) -> str:
+    """The backend a preset trains on when ``--physics`` is not given (``paper``: warp; the others rollout)."""
+    return (PRESETS if cmd == "teacher" else STUDENT_PRESETS)[preset].get("physics", "rollout")
 
 
 def _require_warp(parser: argparse.ArgumentParser) -> None:

@@ -45,7 +45,8 @@ PRESETS: dict[str, dict] = {
             "extra_budget_s": (0.0, 16.0)},
     "paper": {"envs": 2048, "levels": 10, "obstacle_rows": 3, "detour_rows": 2, "dagger": DAggerConfig(rounds=1000, steps_per_round=24, buffer_capacity=1_000_000,
                                                                  batch_size=12288, updates_per_round=20),
-              "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4, "lr": 1e-3, "critic_warmup": 0},
+              "ppo_iterations": 5000, "steps": 24, "epochs": 5, "minibatches": 4, "lr": 1e-3, "critic_warmup": 0,
+              "physics": "warp"},  # a GPU's work (MuJoCo Warp), as the paper teacher's
 }
 
 
@@ -59,13 +60,14 @@ class StudentRun:
     nthread: int = 2
     route: bool = False  # DWA aimed down a shortest path round walls (training.route)
     levels: str = "curriculum"  # each episode's difficulty level (NavConfig.levels)
-    physics: str = "rollout"  # the envs' physics backend (training.physics_backend.PHYSICS; "warp": MuJoCo Warp)
+    physics: str | None = None  # the envs' backend (training.physics_backend.PHYSICS; None: the preset's)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         if self.ablation is not None and self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; choose from {ABLATIONS}")
+        self.physics = self.physics or PRESETS[self.preset].get("physics", "rollout")
         if self.physics not in PHYSICS:
             raise ValueError(f"unknown physics {self.physics!r}; choose from {PHYSICS}")
 
@@ -80,7 +82,7 @@ class StudentRun:
 
 def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: int = 2,
                navigation_guidance: bool = True, num_envs: int | None = None, route: bool = False,
-               levels: str = "curriculum", physics: str = "rollout") -> NavConfig:
+               levels: str = "curriculum", physics: str | None = None) -> NavConfig:
     """The preset's navigation env. Obstacle fields take ``obstacle_rows`` rows of the terrain grid and
     walls across the line to the goal ``detour_rows``, each a different layout at every level: a student
     that saw one layout per level learnt those layouts."""
@@ -88,7 +90,8 @@ def nav_config(preset: str, teacher: TeacherCheckpoint, seed: int = 0, nthread: 
     types = ("obstacles",) * p["obstacle_rows"] + ("detour",) * p["detour_rows"] + TERRAIN_TYPES
     cfg = NavConfig(navigation_guidance=navigation_guidance, route=RouteConfig() if route else None, levels=levels,
                     extra_budget_s=p.get("extra_budget_s", (0.0, 0.0)))
-    cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread, physics=physics,
+    cfg.env = replace(cfg.env, num_envs=num_envs or p["envs"], seed=seed, nthread=nthread,
+                      physics=physics or p.get("physics", "rollout"),
                       residual_reference=teacher.residual_reference, gain_blend_start=teacher.gain_blend,
                       arms_active=teacher.arms_active, terrain=TerrainConfig(types=types, levels=p["levels"]))
     return cfg

@@ -49,14 +49,20 @@ PRESETS: dict[str, dict] = {
         "env": dict(num_envs=4096, episode_s=20.0, terrain=TerrainConfig(levels=10, pyramid_stairs=True, hills=True),
                     **RECIPE),
         "dr_variants": 64, "steps": 24, "hidden": [512, 256, 128], "epochs": 5, "minibatches": 4, "iterations": 20000,
+        "physics": "warp",  # 4096 worlds are a GPU's work (MuJoCo Warp); --physics rollout overrides it
     },
 }
 
 
-def env_config(preset: str, seed: int = 0, nthread: int = 2, physics: str = "rollout") -> EnvConfig:
-    """The preset's env on the ``physics`` backend (``training.physics_backend.PHYSICS``)."""
+def preset_physics(preset: str, physics: str | None = None) -> str:
+    """``physics`` when given, else the preset's backend (``paper``: MuJoCo Warp; the others rollout)."""
+    return physics or PRESETS[preset].get("physics", "rollout")
+
+
+def env_config(preset: str, seed: int = 0, nthread: int = 2, physics: str | None = None) -> EnvConfig:
+    """The preset's env on the ``physics`` backend (``training.physics_backend.PHYSICS``; None: the preset's)."""
     p = PRESETS[preset]
-    cfg = EnvConfig(seed=seed, nthread=nthread, physics=physics, **p["env"])
+    cfg = EnvConfig(seed=seed, nthread=nthread, physics=preset_physics(preset, physics), **p["env"])
     cfg.dr = replace(cfg.dr, variants=p["dr_variants"])
     return cfg
 
@@ -130,13 +136,13 @@ def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
 
 def train_teacher(preset: str, out: Path, iterations: int | None = None, resume: bool = False, seed: int = 0,
                   nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True,
-                  physics: str = "rollout") -> Path:
+                  physics: str | None = None) -> Path:
     """Train (or continue) the locomotion teacher; returns the checkpoint path.
 
     Under ``torchrun`` every rank runs its own environments (its own seed) and the updates are
     data-parallel (``training.distributed``); rank 0 alone writes the checkpoint and the logs, and a
     checkpoint resumes at any world size (a rank whose robots' levels were not saved draws them anew).
-    ``physics``: the backend the envs step on ("rollout", or "warp" for MuJoCo Warp: the same model, contacts
+    ``physics``: the backend the envs step on (None: the preset's; "rollout", or "warp" for MuJoCo Warp: the same model, contacts
     and solver settings, so a checkpoint of one can be resumed or evaluated on the other; how closely the
     two agree is measured in tests/training/test_warp_backend.py)."""
     torch.set_num_threads(torch_threads)

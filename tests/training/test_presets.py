@@ -42,5 +42,16 @@ def test_the_paper_preset_is_the_same_recipe_at_the_papers_scale():
     cpu, paper = asdict(env_config("cpu")), asdict(env_config("paper"))
     assert all(cpu[k] == paper[k] for k in RECIPE), [k for k in RECIPE if cpu[k] != paper[k]]
     assert paper["num_envs"] == 4096 and paper["terrain"]["levels"] == 10
-    scale = {"num_envs", "terrain", "dr"}
+    scale = {"num_envs", "terrain", "dr", "physics"}  # physics: 4096 worlds are a GPU's work
     assert {k for k in cpu if cpu[k] != paper[k]} <= scale
+
+
+def test_the_paper_presets_train_on_warp_unless_told_otherwise():
+    from training.cli import _preset_physics
+    from training.student import StudentRun
+
+    assert env_config("paper").physics == "warp" and env_config("cpu").physics == "rollout"
+    assert env_config("paper", physics="rollout").physics == "rollout"
+    assert _preset_physics("teacher", "paper") == _preset_physics("student", "paper") == "warp"
+    assert _preset_physics("teacher", "cpu") == _preset_physics("student", "cpu") == "rollout"
+    assert StudentRun(Path("t.pt"), "paper").physics == "warp" and StudentRun(Path("t.pt"), "cpu").physics == "rollout"
