@@ -39,7 +39,6 @@ def devices() -> dict:
     from training.physics_warp import import_mujoco_warp
 
     wp, mjw = import_mujoco_warp()
-    wp.config.quiet = True  # no line per kernel module loaded: the figures are what this prints
     wp.init()
     return {"warp_devices": [str(d) for d in wp.get_devices()], "warp_preferred": str(wp.get_preferred_device()),
             "mujoco_warp": getattr(mjw, "__version__", "unknown"), "torch_cuda": torch.cuda.is_available(),

@@ -100,6 +100,7 @@ def import_mujoco_warp() -> tuple[ModuleType, ModuleType]:
         wp, mjw = (importlib.import_module(name) for name in _WARP_MODULES)
     except ImportError as e:  # also a broken install (a missing shared library of warp-lang)
         raise WarpUnavailable(f"{_MISSING_HINT} ({e})") from e
+    wp.config.log_level = wp.LOG_WARNING  # not a line per kernel module loaded: training prints its own progress
     version = getattr(mjw, "__version__", "unknown")
     if version.split(".")[0] != mujoco.__version__.split(".")[0]:  # MuJoCo Warp reads MjModel's fields by name
         raise WarpUnavailable(f"mujoco-warp {version} does not match mujoco {mujoco.__version__}: {_MISSING_HINT}")
