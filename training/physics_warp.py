@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
 from types import ModuleType
 from typing import Any, Sequence
 
@@ -107,6 +108,15 @@ def import_mujoco_warp() -> tuple[ModuleType, ModuleType]:
     return wp, mjw
 
 
+def rank_device(wp: ModuleType) -> str | None:
+    """``cuda:<LOCAL_RANK>`` (modulo the GPUs there are) under torchrun on a machine with CUDA devices, so
+    that each rank steps its worlds on a GPU of its own; None otherwise (Warp's preferred device)."""
+    local = os.environ.get("LOCAL_RANK")
+    if local is None or not wp.is_cuda_available():
+        return None
+    return f"cuda:{int(local) % max(1, wp.get_cuda_device_count())}"
+
+
 def batchable_fields(mjw: ModuleType) -> tuple[str, ...]:
     """Names of the ``mujoco_warp.Model`` array fields with a leading world dimension (spec ``*``)."""
     names = []
@@ -143,7 +153,8 @@ def contact_capacity(model: mujoco.MjModel) -> tuple[int, int]:
 class WarpBackend:
     """N envs as N MuJoCo Warp worlds: the ``PhysicsBackend`` protocol of ``training.physics_backend``.
 
-    ``device``: a Warp device name ("cpu", "cuda:0"; default Warp's preferred). ``nconmax``/``njmax``:
+    ``device``: a Warp device name ("cpu", "cuda:0"; default the rank's GPU under torchrun, else Warp's
+    preferred). ``nconmax``/``njmax``:
     contacts and constraint rows per world (default ``contact_capacity``). ``graph``: capture the substep
     loop as a CUDA graph on CUDA devices (ignored on the CPU device)."""
 
@@ -157,6 +168,7 @@ class WarpBackend:
         self.nstate, self.nsensor, self.nstep, self.num_envs = self.layout.nstate, base.nsensordata, nstep, num_envs
         self._check_state_size(base)
         self.variant_of_env = np.arange(num_envs) % len(self.variants)
+        device = device if device is not None else rank_device(self.wp)
         self.device = self.wp.get_device(device) if device is not None else self.wp.get_preferred_device()
         default_con, default_rows = contact_capacity(base)
         self.nconmax, self.njmax = nconmax or default_con, njmax or default_rows

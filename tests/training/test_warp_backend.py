@@ -249,3 +249,16 @@ def test_a_world_out_of_contact_room_is_an_error_naming_the_size(pair):
     with pytest.raises(WarpCapacityError, match="njmax"):
         backend._check_overflow()
     backend.data.overflow.zero_()
+
+
+@needs_warp
+def test_a_rank_without_a_gpu_keeps_warps_preferred_device(monkeypatch):
+    """Under torchrun each rank takes ``cuda:<LOCAL_RANK>`` when there are GPUs; without one (here) none is
+    forced, and the backend's device is Warp's preferred."""
+    from training.physics_warp import import_mujoco_warp, rank_device
+
+    wp, _ = import_mujoco_warp()
+    monkeypatch.delenv("LOCAL_RANK", raising=False)
+    assert rank_device(wp) is None
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert rank_device(wp) == (f"cuda:{1 % wp.get_cuda_device_count()}" if wp.is_cuda_available() else None)
