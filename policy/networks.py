@@ -20,10 +20,15 @@ from policy.contract import DEFAULT_CONTRACT, PolicyContract
 
 
 def conv_encoder(in_hw: tuple[int, int], channels: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """Conv 3x3 -> max-pool 2x2 -> ELU per stage, then a linear layer to ``out_dim``.
+
+    The pool comes before the ELU: the ELU is monotonic, so max(ELU(a), ELU(b)) = ELU(max(a, b)) and the
+    output is the same, with the ELU run on a quarter of the elements (the depth CNN is most of a
+    DAgger step). Neither layer has parameters, so the parameter names are those of the other order."""
     layers: list[nn.Module] = []
     c_in = 1
     for c in channels:
-        layers += [nn.Conv2d(c_in, c, kernel_size=3, padding=1), nn.ELU(), nn.MaxPool2d(2, ceil_mode=True)]
+        layers += [nn.Conv2d(c_in, c, kernel_size=3, padding=1), nn.MaxPool2d(2, ceil_mode=True), nn.ELU()]
         c_in = c
     h, w = in_hw
     for _ in channels:
