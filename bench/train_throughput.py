@@ -210,6 +210,7 @@ def student_figures(num_envs: int, physics: str = "rollout") -> dict[str, float]
             alg.process_env_step(obs, rew, dones, extras)
         alg.compute_returns(obs)
     alg.num_learning_epochs, alg.num_mini_batches = 1, max(1, num_envs * runner.cfg["num_steps_per_env"] // batch)
+    alg.critic_warmup_updates = 0  # timed with the actor training: the warm-up's frozen actor has no backward pass
     t0 = time.perf_counter()
     alg.update()
     ppo_s = (time.perf_counter() - t0) / alg.num_mini_batches
