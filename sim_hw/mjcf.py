@@ -174,9 +174,11 @@ def _sensors() -> str:
 
 
 def home_qpos(robot: RobotDescription = ROBOT, xy: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0,
-              ground_z: float = 0.0) -> np.ndarray:
-    """Free-joint + joint qpos of the robot standing at the default pose with level soles."""
-    height, pitch = standing_base_pose(robot.default_q, robot)
+              ground_z: float = 0.0, standing: tuple[float, float] | None = None) -> np.ndarray:
+    """Free-joint + joint qpos of the robot standing at the default pose with level soles.
+    ``standing``: ``standing_base_pose(robot.default_q, robot)`` when the caller holds it (the forward
+    kinematics behind it costs ~1.4 ms, and a training env resets thousands of robots)."""
+    height, pitch = standing_base_pose(robot.default_q, robot) if standing is None else standing
     # quaternion of Rz(yaw) Ry(pitch), MuJoCo (w, x, y, z)
     cy, sy, cp, sp = np.cos(yaw / 2), np.sin(yaw / 2), np.cos(pitch / 2), np.sin(pitch / 2)
     quat = np.array([cy * cp, -sy * sp, cy * sp, sy * cp])

@@ -31,6 +31,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
 
 from training.distributed import AdvantagesOverRanks, average_gradients, broadcast_module
+from training.mirror_loss import MirrorLossFromPPOForward
 
 NUM_JOINTS = NUM_POLICY_JOINTS
 JOINT_VEL_SCALE = 0.05  # ~10 rad/s swing velocities -> ~0.5, the size of the position deviations
@@ -156,6 +157,8 @@ class AMPPPO(AdvantagesOverRanks, PPO):
     def __init__(self, actor: MLPModel, critic: MLPModel, storage: RolloutStorage, amp_cfg: dict | None = None,
                  **kwargs) -> None:
         super().__init__(actor, critic, storage, **kwargs)
+        if self.symmetry is not None:  # the same mirror loss without a second actor pass over the batch
+            self.symmetry = MirrorLossFromPPOForward.replacing(self.symmetry)
         self.amp_cfg = AMPConfig(**(amp_cfg or {}))
         group = self.amp_cfg.obs_group
         if group not in storage.observations.keys():

@@ -28,6 +28,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from drivers.kinematics import standing_base_pose
 from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from policy.contract import DEFAULT_CONTRACT
 from perception.height_scan import HeightScanGrid
@@ -258,6 +259,7 @@ class KuavoLocoEnv(VecEnv):
         self.terrain = TerrainGrid.build(cfg.terrain)
         self.scan_grid = HeightScanGrid()
         self.ref = ReferenceGait(period=cfg.gait_period)
+        self.standing_pose = standing_base_pose()  # every reset's home pose: its kinematics once, not per robot
         self._build_models()
         r = ROBOT
         self.default_q = r.default_q[:NUM_ACTIONS]
@@ -403,7 +405,7 @@ class KuavoLocoEnv(VecEnv):
         yaw = rng.uniform(-cfg.spawn_yaw, cfg.spawn_yaw, n)
         ground = self.terrain.scene.height_at(xy[:, 0], xy[:, 1])
         for j, i in enumerate(ids):
-            qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01)
+            qpos = home_qpos(ROBOT, tuple(xy[j]), float(yaw[j]), float(ground[j]) + 0.01, self.standing_pose)
             self.state[i] = 0.0
             self.state[i, self.layout.qpos] = qpos
         self.spawn_xy[ids] = self._last_xy[ids] = xy

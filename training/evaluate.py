@@ -117,7 +117,7 @@ def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, s
         env.spawn_xy[:] = origin
         for i in ids:
             yaw = env.rng.uniform(-math.pi, math.pi)
-            env.state[i, env.layout.qpos] = home_qpos(ROBOT, tuple(origin), float(yaw), 0.01)
+            env.state[i, env.layout.qpos] = home_qpos(ROBOT, tuple(origin), float(yaw), 0.01, env.standing_pose)
         env.goal[:] = (*(origin + np.array([6.0, 0.0])), 0.0)
     env._refresh_views(ids)
     env.obs = env._observations()

@@ -179,3 +179,71 @@ def test_env_without_amp_group_is_rejected():
 
     with pytest.raises(KeyError, match="amp"):
         OnPolicyRunner(NoAmp(), _train_cfg(), log_dir=None)
+
+
+def _toy_mirror(env, obs: TensorDict | None, actions: torch.Tensor | None):
+    """A sagittal-mirror stand-in (any involution serves): policy rows reversed and negated."""
+    out_obs = out_act = None
+    if obs is not None:
+        mirrored = obs.clone()
+        mirrored["policy"] = -obs["policy"].flip(-1)
+        out_obs = torch.cat([obs, mirrored], dim=0)
+    if actions is not None:
+        out_act = torch.cat([actions, -actions.flip(-1)], dim=0)
+    return out_obs, out_act
+
+
+def _one_update_with(symmetry_class: type | None) -> tuple[list[torch.Tensor], dict, int]:
+    """The actor after one PPO+AMP update with the mirror loss, and the rows the actor's MLP saw."""
+    torch.manual_seed(0)
+    cfg = _train_cfg()
+    cfg["algorithm"]["symmetry_cfg"] = {"data_augmentation_func": _toy_mirror, "use_data_augmentation": False,
+                                        "use_mirror_loss": True, "mirror_loss_coeff": 0.5}
+    env = RandomMotionEnv()
+    alg: AMPPPO = OnPolicyRunner(env, cfg, log_dir=None).alg
+    if symmetry_class is not None:  # rsl_rl's own extension, as PPO builds it from symmetry_cfg
+        alg.symmetry = symmetry_class(**cfg["algorithm"]["symmetry_cfg"], env=env)
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(8):
+            obs, rewards, dones, extras = env.step(alg.act(obs))
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+    rows = [0]
+    hook = alg.actor.mlp.register_forward_hook(lambda _m, inputs, _out: rows.__setitem__(0, rows[0] + len(inputs[0])))
+    torch.manual_seed(1)  # the same mini-batches for both
+    losses = alg.update()
+    hook.remove()
+    return [p.detach().clone() for p in alg.actor.parameters()], losses, rows[0]
+
+
+def test_mirror_loss_reuses_ppos_forward_with_rsl_rls_result():
+    from rsl_rl.extensions import Symmetry
+    from training.mirror_loss import MirrorLossFromPPOForward
+
+    fused, fused_losses, fused_rows = _one_update_with(None)
+    reference, reference_losses, reference_rows = _one_update_with(Symmetry)
+    assert reference_losses["symmetry"] > 0.0
+    assert fused_losses["symmetry"] == pytest.approx(reference_losses["symmetry"], rel=1e-5)
+    for a, b in zip(fused, reference):
+        assert torch.allclose(a, b, atol=1e-6), (a - b).abs().max()
+    # PPO's pass plus the mirrored half, against PPO's pass plus both halves again: 2/3 of the rows
+    assert 3 * fused_rows == 2 * reference_rows
+    assert isinstance(OnPolicyRunner(RandomMotionEnv(), {**_train_cfg(), "algorithm": {
+        **_train_cfg()["algorithm"], "symmetry_cfg": {"data_augmentation_func": _toy_mirror, "use_mirror_loss": True,
+                                                      "mirror_loss_coeff": 0.5}}}, log_dir=None).alg.symmetry,
+                      MirrorLossFromPPOForward)
+
+
+def test_mirror_loss_refuses_a_batch_the_actor_has_not_just_seen():
+    from types import SimpleNamespace
+
+    from training.mirror_loss import MirrorLossFromPPOForward
+
+    env = RandomMotionEnv()
+    loss = MirrorLossFromPPOForward(env, _toy_mirror, use_mirror_loss=True, mirror_loss_coeff=0.5)
+    alg: AMPPPO = OnPolicyRunner(env, _train_cfg(), log_dir=None).alg
+    obs = env.get_observations()
+    alg.actor(obs[:4], stochastic_output=True)
+    with pytest.raises(RuntimeError, match="PPO's forward"):
+        loss.compute_loss(alg.actor, SimpleNamespace(observations=obs), len(obs))

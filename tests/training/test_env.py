@@ -26,6 +26,18 @@ def test_shapes_and_groups(env):
     assert env.num_actions == 26 and env.max_episode_length == 50
 
 
+def test_resets_stand_robots_on_the_home_pose_of_the_robot_description(env):
+    from sim_hw.mjcf import home_qpos
+
+    ids = np.array([0, 5])
+    env._reset_envs(ids)
+    for i in ids:
+        qpos = env.state[i, env.layout.qpos]
+        ground = float(env.terrain.scene.height_at(qpos[:1], qpos[1:2])[0])
+        yaw = 2.0 * np.arctan2(qpos[6], qpos[3])  # Rz(yaw) Ry(pitch): w = cy cp, z = sy cp
+        assert np.allclose(qpos, home_qpos(ROBOT, (qpos[0], qpos[1]), yaw, ground + 0.01), atol=1e-12)
+
+
 def test_step_rewards_finite_and_timeouts_reset(env):
     rng = torch.Generator().manual_seed(0)
     saw_timeout = False
