@@ -6,7 +6,9 @@
 - the teacher env's full env-steps/s (observations, rewards, resets and PPO actor inference), as a
   ratio to the live-state raw policy-step figure (goal >= 0.5);
 - the iteration split of the cpu preset's PPO(+AMP) iteration: physics, the env's own logic,
-  actor inference and rollout storage, and the update (seconds per iteration and shares);
+  actor inference and rollout storage, and the update (seconds per iteration and shares); the update
+  also with rsl_rl's own mirror loss (the baseline, same run) and at the threads the measured load
+  leaves free (``training.update_threads``);
 - the student (navigation) env with ray-cast noisy depth, DWA at 10 Hz, composite-teacher labels and
   student inference: env-steps/s; and the time per policy update of DAgger (one minibatch) and of
   PPO + BC (one minibatch), the pair the paper reports as 0.08 s vs 0.24 s.
@@ -24,16 +26,19 @@ _sys.path[0] = str(_Path(__file__).resolve().parents[1])  # bench/perception.py 
 import argparse
 import copy
 import json
+import math
 import time
 
 import numpy as np
 import torch
+from rsl_rl.extensions import Symmetry
 from rsl_rl.runners import OnPolicyRunner
 
 from training.env import KuavoLocoEnv
 from training.physics_backend import TRAINING_PHYSICS
 from training.student import PRESETS as STUDENT_PRESETS
 from training.teacher import PRESETS, env_config, train_config
+from training.update_threads import LoadAwareUpdateThreads
 
 
 _TEACHER = _Path(__file__).resolve().parents[1] / "training" / "checkpoints" / "teacher_cpu" / "latest.pt"
@@ -96,6 +101,7 @@ def main() -> None:
     with torch.inference_mode():
         for _ in range(5):
             obs, *_ = env.step(alg.act(obs))
+        load = LoadAwareUpdateThreads()  # measures the others' load during the collection, as training does
         split = collect(env, alg, obs, runner.cfg["num_steps_per_env"])
     full = split["steps"] * n / split["collect_s"]
     # raw physics again from the states the env is in now (stepping robots, falls, resets): the same
@@ -105,9 +111,8 @@ def main() -> None:
     for _ in range(args.steps):
         be.step(live.copy(), live_control)
     raw_live = args.steps * n * cfg.decimation / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    alg.update()
-    update_s = time.perf_counter() - t0
+    update = update_figures(alg, load, reps=1 if args.quick else 2)
+    update_s = update["update_s"]
     steps = split["steps"]
     policy_raw, policy_live = raw / cfg.decimation, raw_live / cfg.decimation
     print(f"physics: {args.physics} on {device}")
@@ -115,7 +120,11 @@ def main() -> None:
           f"policy steps/s; from the env's live states: {raw_live:,.0f} = {policy_live:,.0f} policy steps/s")
     print(f"teacher env, full step incl. obs/rewards/resets/PPO inference: {full:,.0f} env-steps/s "
           f"(ratio {full / policy_live:.2f} to live-state physics, goal >= 0.5; {full / policy_raw:.2f} to standing)")
-    print(f"PPO+AMP update per iteration (cpu preset, {n} x {steps} samples): {update_s:.2f} s")
+    print(f"PPO+AMP update per iteration (cpu preset, {n} x {steps} samples), one thread: {update_s:.2f} s; with "
+          f"rsl_rl's mirror loss (a second actor pass over the batch) {update['rsl_rl_mirror_loss_s']:.2f} s "
+          f"(ratio {update_s / update['rsl_rl_mirror_loss_s']:.2f}); at the {update['threads']} thread(s) the "
+          f"measured load leaves free {update['at_free_threads_s']:.2f} s "
+          f"(ratio {update['at_free_threads_s'] / update['rsl_rl_mirror_loss_s']:.2f})")
     shares = iteration_split(split, update_s)
     print("iteration split (s per iteration, share): " + ", ".join(
         f"{k} {v:.3f} s {shares[k]:.0%}" for k, v in shares["seconds"].items()))
@@ -129,6 +138,7 @@ def main() -> None:
                       "policy_steps_per_s_raw": round(policy_raw), "physics_steps_per_s_live": round(raw_live),
                       "env_steps_per_s": round(full), "ratio": round(full / policy_live, 3),
                       "ratio_to_standing": round(full / policy_raw, 3), "ppo_update_s": round(update_s, 3),
+                      "update": {k: round(v, 3) for k, v in update.items()},
                       "iteration_split_s": {k: round(v, 4) for k, v in shares["seconds"].items()},
                       "student": {k: round(v, 4) for k, v in student.items()}}))
 
@@ -150,6 +160,27 @@ def collect(env: KuavoLocoEnv, alg, obs, steps: int) -> dict[str, float]:
     del env.backend.step  # the instance attribute: the class's step again
     return {"steps": steps, "collect_s": collect_s, "physics_s": timer.seconds, "env_s": env_s - timer.seconds,
             "policy_s": collect_s - env_s}
+
+
+def update_figures(alg, load: LoadAwareUpdateThreads, reps: int) -> dict[str, float]:
+    """One PPO+AMP update on the collected rollout, timed (best of ``reps``, interleaved) three ways: this
+    project's mirror loss at one thread, rsl_rl's own at one thread, and ours at the threads ``load``
+    leaves free. An update leaves the rollout in the storage, so each times the same work."""
+    threads = load.choose()
+    ours, reference = alg.symmetry, Symmetry(env=alg.symmetry.env, data_augmentation_func=alg.symmetry.data_augmentation_func,
+                                             use_mirror_loss=True, mirror_loss_coeff=alg.symmetry.mirror_loss_coeff)
+    best = {"update_s": math.inf, "rsl_rl_mirror_loss_s": math.inf, "at_free_threads_s": math.inf}
+    for _ in range(reps):
+        for key, symmetry, n in (("update_s", ours, 1), ("rsl_rl_mirror_loss_s", reference, 1),
+                                 ("at_free_threads_s", ours, threads)):
+            alg.symmetry = symmetry
+            torch.set_num_threads(n)
+            t0 = time.perf_counter()
+            alg.update()
+            best[key] = min(best[key], time.perf_counter() - t0)
+    alg.symmetry = ours
+    torch.set_num_threads(1)
+    return {**best, "threads": threads}
 
 
 def iteration_split(split: dict[str, float], update_s: float) -> dict:

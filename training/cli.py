@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--resume", action="store_true", help="continue from <out>/latest.pt")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--nthread", type=int, default=2, help="physics threads")
-    t.add_argument("--torch-threads", type=int, default=1)
+    _threads_options(t)
     t.add_argument("--no-amp", action="store_true", help="plain PPO with the gait priors only")
     _physics_option(t, TRAINING_PHYSICS, "MuJoCo in threads (mujoco.rollout), or MuJoCo Warp (the GPU if there is one)")
     e = sub.add_parser("eval-teacher", help="velocity tracking and fall rate per terrain")
@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="aim DWA down a shortest path when a wall blocks the line to the goal (training.route)")
     s.add_argument("--levels", choices=LEVEL_SAMPLING, default="curriculum",
                    help="each episode's terrain level: the success curriculum, or a uniform draw over all levels")
+    _threads_options(s)
     _physics_option(s, TRAINING_PHYSICS, "MuJoCo in threads (mujoco.rollout), or MuJoCo Warp (the GPU if there is one)")
     v = sub.add_parser("eval", help="NSR, T, PO, TSR, joint acceleration and smoothness of an exported student")
     who = v.add_mutually_exclusive_group(required=True)
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
 
         out = args.out or Path(f"runs/teacher_{args.preset}")
         path = train_teacher(args.preset, out, args.iterations, args.resume, args.seed, args.nthread,
-                             args.torch_threads, amp=not args.no_amp, physics=args.physics)
+                             args.torch_threads, amp=not args.no_amp, physics=args.physics,
+                             update_threads=args.update_threads)
         print(f"checkpoint: {path}")
     elif args.cmd == "eval-teacher":
         from training.eval_teacher import run
@@ -106,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path(f"runs/student_{args.preset}" + (f"_{args.ablation}" if args.ablation else ""))
         run = StudentRun(args.teacher, args.preset, out, args.ablation, args.seed, args.nthread, args.route,
                          args.levels, args.physics)
-        path = train_student(run, args.dagger_rounds, args.ppo_iterations)
+        path = train_student(run, args.dagger_rounds, args.ppo_iterations, args.torch_threads, args.update_threads)
         print(f"student: {path}")
     elif args.cmd == "eval":
         from policy.export import ContractError
@@ -129,6 +131,21 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             p.error(str(e))
     return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _threads_options(parser: argparse.ArgumentParser) -> None:
+    """Torch threads while collecting, and the most an update may use (as other processes leave free)."""
+    parser.add_argument("--torch-threads", type=_positive_int, default=1, help="torch threads while collecting")
+    parser.add_argument("--update-threads", type=_positive_int, default=None,
+                        help="the most threads an update may use, as many as the load measured during the "
+                             "collection leaves free (default: this process's CPUs; 1: one thread throughout)")
 
 
 def _physics_option(parser: argparse.ArgumentParser, choices: tuple[str, ...], help: str,

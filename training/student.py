@@ -32,6 +32,7 @@ from training.physics_backend import PHYSICS
 from training.route import RouteConfig
 from training.teacher import atomic_save, trained_modules
 from training.terrain import TERRAIN_TYPES, TerrainConfig
+from training.update_threads import LoadAwareUpdateThreads
 
 ABLATIONS = ("no_nav_guidance", "no_loco_teacher", "no_stage1", "no_stage2")
 
@@ -130,8 +131,11 @@ def _git_commit() -> str:
 
 
 def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterations: int | None = None,
-                  torch_threads: int = 1) -> Path:
+                  torch_threads: int = 1, update_threads: int | None = None) -> Path:
     """Run the stages the ablation keeps, then export; returns the exported TorchScript path.
+
+    ``torch_threads``: while collecting; ``update_threads``: the most an update (a DAgger round's fit,
+    a PPO + BC update) may use (None: this process's CPUs), as many as other processes leave free.
 
     Under ``torchrun`` both stages are data-parallel (``training.distributed``): each rank its own
     environments and seed (DAgger: its own reservoir), the gradients averaged; rank 0 alone writes."""
@@ -154,6 +158,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     if run.stage1:
         dcfg = replace(p["dagger"], seed=ranks.seed(run.seed))
         dagger = DAgger(env, student, dcfg)
+        LoadAwareUpdateThreads(update_threads, torch_threads).install(dagger, "_fit")
         ckpt = run.out / "stage1.pt"
         if ckpt.exists():
             dagger.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False))
@@ -164,6 +169,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
         bc = 0.0 if run.ablation == "no_loco_teacher" else 0.2
         runner = DataParallelRunner(env, copy.deepcopy(stage2_config(run.preset, bc)),
                                     log_dir=str(run.out / "tb") if ranks.is_main else None, device="cpu")
+        LoadAwareUpdateThreads(update_threads, torch_threads).install(runner.alg)
         ckpt = run.out / "stage2.pt"
         if ckpt.exists():
             runner.load(str(ckpt))

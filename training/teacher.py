@@ -24,6 +24,7 @@ from training.distributed import DataParallelRunner, check_in_sync, init
 from training.env import ARMS, CommandConfig, EnvConfig, KuavoLocoEnv
 from training.rewards import RewardConfig
 from training.terrain import TerrainConfig
+from training.update_threads import LoadAwareUpdateThreads
 
 # The recipe: every setting the cpu teacher needed, each answering a measured failure (the terrain shares,
 # straight commands, pyramids, the progress curriculum, heading hold, hills, arms, the gain curriculum
@@ -136,8 +137,11 @@ def atomic_save(runner: OnPolicyRunner, path: Path, infos: dict) -> None:
 
 def train_teacher(preset: str, out: Path, iterations: int | None = None, resume: bool = False, seed: int = 0,
                   nthread: int = 2, torch_threads: int = 1, chunk: int = 10, amp: bool = True,
-                  physics: str | None = None) -> Path:
+                  physics: str | None = None, update_threads: int | None = None) -> Path:
     """Train (or continue) the locomotion teacher; returns the checkpoint path.
+
+    ``torch_threads``: while collecting; ``update_threads``: the most the update may use (None: the
+    CPUs this process may run on), as many as other processes leave free (``training.update_threads``).
 
     Under ``torchrun`` every rank runs its own environments (its own seed) and the updates are
     data-parallel (``training.distributed``); rank 0 alone writes the checkpoint and the logs, and a
@@ -153,6 +157,7 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
     env = KuavoLocoEnv(ecfg)
     cfg = train_config(preset, amp)
     runner = DataParallelRunner(env, copy.deepcopy(cfg), log_dir=str(out / "tb") if ranks.is_main else None, device="cpu")
+    threads = LoadAwareUpdateThreads(update_threads, torch_threads).install(runner.alg)
     ckpt = out / "latest.pt"
     if not (resume and ckpt.exists()):
         # start from "do nothing": zero mean actions hold the default pose (stable at the curriculum's
@@ -187,7 +192,8 @@ def train_teacher(preset: str, out: Path, iterations: int | None = None, resume:
         runner.learn(n, init_at_random_ep_len=runner.current_learning_iteration == 0)
         runner.current_learning_iteration += 1
         bar.update(n)
-        bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f}")
+        bar.set_postfix_str(f"vx_max {env.vx_max:.2f} level {env.level.mean():.2f} gains {env.gain_blend:.2f} "
+                            f"update threads {threads.history[-1]}")
         check_in_sync(trained_modules(runner))
         if not ranks.is_main:
             continue
