@@ -6,7 +6,9 @@ The student's observation (paper, appendix "Observation Terms for Student Policy
   action, time left, gait clock — each with its scale and clip below;
 - ``height_scan`` (1, 17, 11): the shared sampler's encoding (``perception.height_scan``);
 - ``depth`` (1, 18, 32): the shared depth transform's output (``perception.depth``).
-Actions: 26 numbers in policy-joint order; joint target = default + action_scale * clip(action).
+Actions: 26 numbers in policy-joint order; joint target = default + action_scale * clip(action),
+except for the ``held_joints`` a policy was trained with held (training ignored its outputs for them
+and held them at the default): their target is the default, whatever the network says.
 
 The gait clock (sin, cos of 2 pi t / gait period, t counted from the start of WALK, the episode
 start in training) is not in the paper's table. It is there because the locomotion teacher is a
@@ -33,7 +35,8 @@ from perception.depth import DepthTransform
 from perception.height_scan import HeightScanGrid
 
 CONTRACT_VERSION = 2  # 2: the gait clock
-_OWN_FIELDS = frozenset({"kp", "kd"})  # per-policy fields, bounded by check_robot instead of compared
+# per-policy fields: the gains are bounded by check_robot, the held joints checked against the joint names
+_OWN_FIELDS = frozenset({"kp", "kd", "held_joints"})
 
 
 @dataclass(frozen=True)
@@ -78,11 +81,21 @@ class PolicyContract:
     budget_margin_s: float = 4.0
     gait_period_s: float = 0.8  # one gait cycle (two steps) of the teacher's reference gait
     quaternion: str = "wxyz"  # MuJoCo convention, everywhere
+    # joints the policy was trained with held at the default (e.g. the arms of an arms-held teacher):
+    # their outputs were never applied in training, so the robot must never receive them either
+    held_joints: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         # ``assemble`` writes one frame of proprioception: a stacked history would leave its tail unset
         if self.history != 1:
             raise ValueError(f"history {self.history!r}: observation history stacking is not implemented (1 only)")
+        unknown = [j for j in self.held_joints if j not in self.joint_names]
+        if unknown or len(set(self.held_joints)) != len(self.held_joints):
+            raise ValueError(f"held_joints must be distinct policy joints; unknown or repeated: "
+                             f"{unknown or list(self.held_joints)}")
+        held = np.zeros(len(self.joint_names), dtype=bool)
+        held[[self.joint_names.index(j) for j in self.held_joints]] = True
+        object.__setattr__(self, "_held_mask", held)  # frozen: a derived cache, not a field
 
     @property
     def proprio_size(self) -> int:
@@ -109,8 +122,9 @@ class PolicyContract:
         d["proprio"] = tuple(Term(**t) for t in d["proprio"])
         d["height_scan"] = HeightScanGrid.from_dict(d["height_scan"])
         d["depth"] = DepthTransform(**d["depth"])
-        for k in ("joint_names", "default_q", "kp", "kd", "time_budget_s"):
-            d[k] = tuple(d[k])
+        for k in ("joint_names", "default_q", "kp", "kd", "time_budget_s", "held_joints"):
+            if k in d:  # held_joints: absent in files written before it existed (nothing held)
+                d[k] = tuple(d[k])
         return cls(**d)
 
     def differences(self, other: "PolicyContract") -> list[str]:
@@ -154,9 +168,15 @@ class PolicyContract:
         """The time budget training gives a goal this far away (the runtime's default too)."""
         return np.clip(np.asarray(distance_m) / self.nominal_speed_m_s + self.budget_margin_s, *self.time_budget_s)
 
+    def with_held_joints(self, names: tuple[str, ...] | list[str]) -> "PolicyContract":
+        """This contract for a policy trained with ``names`` held at the default pose."""
+        return replace(self, held_joints=tuple(names))
+
     def targets(self, action: np.ndarray) -> np.ndarray:
-        """Joint targets (policy joints) for an action."""
-        return np.asarray(self.default_q) + self.action_scale * np.clip(action, -self.action_clip, self.action_clip)
+        """Joint targets (policy joints) for an action; the held joints stay at the default."""
+        default = np.asarray(self.default_q)
+        targets = default + self.action_scale * np.clip(action, -self.action_clip, self.action_clip)
+        return np.where(self._held_mask, default, targets)
 
     def gait_phase(self, walk_steps: np.ndarray | int) -> np.ndarray:
         """Gait phase in [0, 1) after ``walk_steps`` policy ticks of WALK (episode steps in training)."""

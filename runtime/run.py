@@ -341,6 +341,8 @@ class Run:
                   "odometry": pose.latest() is not None,
                   "joint_count": bus.latest() is not None and len(bus.latest().q) == ROBOT.num_joints,
                   "policy": "verified" if runner is not None else "none installed: STAND only",
+                  # trained held: the runtime sends their default pose, never the policy's output for them
+                  "held_joints": list(runner.contract.held_joints) if runner is not None else [],
                   "odometry_source": pose.label}
         self.event("preflight", checks)
         if not (checks["joint_state"] and checks["imu"] and checks["joint_count"]):

@@ -21,12 +21,14 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from policy.contract import DEFAULT_CONTRACT
+from drivers.robot import ROBOT
+from policy.contract import DEFAULT_CONTRACT, PolicyContract
 from policy.export import export_policy
 from policy.networks import HIDDEN, StudentNet
 from training.composite_teacher import TeacherCheckpoint, load_teacher
 from training.distill import DAgger, DAggerConfig, run_dagger
 from training.distributed import DataParallelRunner, check_in_sync, init
+from training.env import ARMS
 from training.nav_env import KuavoNavEnv, NavConfig
 from training.physics_backend import PHYSICS
 from training.route import RouteConfig
@@ -123,6 +125,13 @@ def stage2_config(preset: str, bc_coef: float) -> dict:
     }
 
 
+def student_contract(teacher: TeacherCheckpoint) -> PolicyContract:
+    """The contract a student distilled from ``teacher`` is exported with: the gains its env ran at, and
+    the arms held when the teacher held them (training applied the default pose, never their outputs)."""
+    held = () if teacher.arms_active else ROBOT.policy_joint_names[ARMS]
+    return DEFAULT_CONTRACT.with_gains(*teacher.gains()).with_held_joints(held)
+
+
 def _git_commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
@@ -197,8 +206,7 @@ def train_student(run: StudentRun, dagger_rounds: int | None = None, ppo_iterati
     provenance["update_time_s"] = timings  # per gradient step (one minibatch), the paper's 0.08 s vs 0.24 s
     if not ranks.is_main:
         return run.out / "student.pt"  # rank 0's, once it has written it
-    contract = DEFAULT_CONTRACT.with_gains(*teacher.gains())
-    path = export_policy(student, run.out / "student.pt", contract, provenance=provenance)
+    path = export_policy(student, run.out / "student.pt", student_contract(teacher), provenance=provenance)
     (run.out / "provenance.json").write_text(json.dumps(provenance, indent=1))
     (run.out / "config.json").write_text(json.dumps({"run": {k: str(v) for k, v in asdict(run).items()},
                                                      "nav": asdict(cfg)}, indent=1, default=str))

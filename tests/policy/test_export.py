@@ -120,5 +120,6 @@ def test_the_shipped_student_passes_the_contract_check():
     assert c.version == DEFAULT_CONTRACT.version and c.proprio == DEFAULT_CONTRACT.proprio
     beside = json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
     assert pol.provenance["stage1_rounds"] == beside["stage1_rounds"] and "simulation only" in beside["status"]
+    assert c.held_joints == c.joint_names[12:26]  # its teacher held the arms: the robot gets their default pose
     a = pol(torch.zeros(4, c.proprio_size), torch.zeros(4, *c.height_scan_shape), torch.zeros(4, *c.depth_shape))
     assert a.shape == (4, 26) and torch.isfinite(a).all() and a.abs().max() > 0  # trained weights, not zeros

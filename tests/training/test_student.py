@@ -504,3 +504,31 @@ def test_eval_runs_the_emulators_drive_physics_on_request(teacher_ckpt):
     env.close()
     with pytest.raises(ValueError, match="physics must be"):
         _scene_env("flat", 1, 0, 0, subject, physics="isaac")
+
+
+@pytest.mark.parametrize("arms_active", [False, True])
+def test_the_runtime_sends_the_joint_targets_training_applied(teacher_ckpt, tmp_path, arms_active):
+    """A student exported from this teacher, loaded as the runtime loads it: its targets for an action are
+    the ones the navigation env applied for that action, arms included (held arms: the default pose)."""
+    from policy.export import export_policy, load_policy
+    from policy.networks import StudentNet
+    from runtime.policy_runner import PolicyRunner
+    from training.student import student_contract
+
+    teacher = replace(TeacherCheckpoint.read(teacher_ckpt), arms_active=arms_active)
+    env = make_env(teacher, nav_config("smoke", teacher, seed=5, nthread=1))
+    try:
+        path = export_policy(StudentNet(), tmp_path / "student.pt", student_contract(teacher))
+        runtime = PolicyRunner(load_policy(path), warmup=1)
+        assert runtime.contract.held_joints == (() if arms_active else runtime.contract.joint_names[12:26])
+        action = np.random.default_rng(0).uniform(-0.4, 0.4, (env.num_envs, 26)).astype(np.float32)
+        _, _, dones, _ = env.step(torch.from_numpy(action))
+        sent = np.stack([runtime.targets(a) for a in action.astype(np.float64)])
+        live = ~dones.numpy().astype(bool)  # a reset robot's targets are the reset's
+        assert live.any()
+        assert np.all((sent > env.lower[:26]) & (sent < env.upper[:26]))  # nothing clipped: the raw mapping
+        np.testing.assert_allclose(env.targets[live, :26], sent[live], atol=1e-9)
+        moved = np.abs(sent[:, 12:26] - np.asarray(runtime.contract.default_q)[12:26]).max()
+        assert (moved > 0.05) == arms_active
+    finally:
+        env.close()
