@@ -75,11 +75,22 @@ def test_a_frozen_startup_heap_is_not_walked_by_later_full_collections():
     from runtime.control import freeze_startup_heap
 
     def full_collection_s() -> float:  # this thread's CPU time: the other threads and processes do not count
-        best = float("inf")
-        for _ in range(3):
+        """Best of three full passes that really ran: CPython runs one collection at a time, and a
+        ``gc.collect()`` made while another thread is inside one (preempted in a finaliser, say: a
+        leftover thread of an earlier test) returns 0 at once. A fresh cycle makes a real pass find >= 1."""
+        best, passes, deadline = float("inf"), 0, time.monotonic() + 30.0
+        while passes < 3:
+            cycle: list = []
+            cycle.append(cycle)
+            del cycle
             t0 = time.thread_time()
-            gc.collect()
-            best = min(best, time.thread_time() - t0)
+            found = gc.collect()
+            spent = time.thread_time() - t0
+            if found == 0:
+                assert time.monotonic() < deadline, "another thread stayed inside a collection for 30 s"
+                time.sleep(0.01)
+                continue
+            best, passes = min(best, spent), passes + 1
         return best
 
     ballast = [[i] for i in range(300_000)]  # a built process: torch, zenoh, MuJoCo, numpy objects
