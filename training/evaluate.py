@@ -30,6 +30,7 @@ from drivers.robot import NUM_POLICY_JOINTS, ROBOT
 from policy.export import LoadedPolicy, load_policy
 from sim_hw.mjcf import home_qpos
 from training.composite_teacher import TeacherCheckpoint, load_teacher
+from training.env import ARMS
 from training.metrics import (EpisodeRecord, mean_joint_acceleration, navigation_metrics, outcomes,
                               terrain_success_rate, trajectory_smoothness)
 from training.nav_env import KuavoNavEnv, NavConfig
@@ -66,6 +67,16 @@ def gain_blend_of(policy: LoadedPolicy) -> float:
     return float(np.clip(np.mean((kp[legs] - lo[legs]) / (hi[legs] - lo[legs])), 0.0, 1.0))
 
 
+def arms_active_of(policy: LoadedPolicy) -> bool:
+    """Whether the env drives the arms for this policy: yes unless its contract holds them, as the
+    runtime does (``PolicyContract.held_joints``). Only the arms can be held: training holds nothing else."""
+    held, arms = set(policy.contract.held_joints), set(ROBOT.policy_joint_names[ARMS])
+    if held - arms or (held and held != arms):
+        raise ValueError(f"{policy.path}: held joints {sorted(held)} are not the arms, all of them: "
+                         "no training environment holds those")
+    return not held
+
+
 Actor = Callable[[TensorDict], torch.Tensor]  # the env's observation groups -> contract-space actions
 
 
@@ -77,12 +88,13 @@ class Subject:
     gain_blend: float
     teacher: TeacherCheckpoint | None = None
     provenance: dict | None = None
+    arms_active: bool = False  # a student's: driven unless its contract holds them
 
     @classmethod
     def student(cls, path: Path) -> "Subject":
         policy = load_policy(path)
         return cls(lambda obs: policy(obs["proprio"], obs["height_scan"], obs["depth"]), gain_blend_of(policy),
-                   provenance=policy.provenance)
+                   provenance=policy.provenance, arms_active=arms_active_of(policy))
 
     @classmethod
     def composite_teacher(cls, path: Path) -> "Subject":
@@ -97,7 +109,7 @@ def _scene_env(scene: str, envs: int, seed: int, level: int, subject: Subject, s
     rows = EVAL_OBSTACLE_LAYOUTS if scene in NAV_SCENES and not same_start else 1
     cfg = NavConfig(spawn_yaw=spawn_yaw, halt_fraction=0.0)  # the paper's metrics: every goal stays put
     residual = subject.teacher.residual_reference if subject.teacher else cfg.env.residual_reference
-    arms = subject.teacher.arms_active if subject.teacher else cfg.env.arms_active
+    arms = subject.teacher.arms_active if subject.teacher else subject.arms_active
     cfg.env = replace(cfg.env, num_envs=envs, seed=seed, gain_blend_start=subject.gain_blend, max_init_level=0,
                       terrain=TerrainConfig(types=(scene,) * rows, levels=EVAL_LEVELS,
                                             obstacle_seed=EVAL_OBSTACLE_SEED + seed),

@@ -532,3 +532,18 @@ def test_the_runtime_sends_the_joint_targets_training_applied(teacher_ckpt, tmp_
         assert (moved > 0.05) == arms_active
     finally:
         env.close()
+
+
+def test_the_evaluation_drives_the_arms_unless_the_contract_holds_them(tmp_path):
+    from policy.contract import DEFAULT_CONTRACT
+    from policy.export import export_policy, load_policy
+    from policy.networks import StudentNet
+    from training.evaluate import arms_active_of
+
+    arms = DEFAULT_CONTRACT.joint_names[12:26]
+    for name, held, driven in (("driven", (), True), ("held", arms, False)):
+        path = export_policy(StudentNet(), tmp_path / f"{name}.pt", DEFAULT_CONTRACT.with_held_joints(held))
+        assert arms_active_of(load_policy(path)) is driven
+    path = export_policy(StudentNet(), tmp_path / "leg.pt", DEFAULT_CONTRACT.with_held_joints(DEFAULT_CONTRACT.joint_names[:1]))
+    with pytest.raises(ValueError, match="not the arms"):
+        arms_active_of(load_policy(path))
